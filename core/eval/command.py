@@ -1,0 +1,100 @@
+"""``planarrecon eval PRED GT``: score one reconstruction against one ground truth.
+
+PRED is a reconstruction folder (``planes_mesh.ply``), a synthetic scene folder
+(its ``gt/mesh.ply``, so ``planarrecon eval SCENE SCENE`` scores the GT against
+itself) or a mesh file; GT is a scene folder with ``gt/mesh.ply``. The metrics
+and their protocol are described in ``metrics.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("pred", help="prediction: reconstruction folder (planes_mesh.ply), scene folder or .ply file")
+    parser.add_argument("gt", help="ground truth: scene folder with gt/mesh.ply, or the .ply file")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
+    parser.add_argument("--threshold", type=_positive_float, default=0.05, help="precision/recall distance in metres (0.05)")
+    parser.add_argument("--voxel", type=_positive_float, default=0.02, help="downsampling voxel in metres (0.02)")
+    parser.add_argument("--density", type=_positive_float, default=40_000.0,
+                        help="surface samples per square metre before downsampling (40000 = 4 per cm2)")
+    parser.add_argument("--top-k", type=_positive_int, default=20, help="largest GT planes in the per-plane metrics (20)")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed (0)")
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 4) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value * scale:.{digits}f}"
+
+
+def format_table(result: dict) -> str:
+    """A short human-readable table of ``result`` (as returned by ``evaluate_meshes``)."""
+    g, s, p, c = result["geometry"], result["segmentation"], result["per_plane"], result["counts"]
+    lines = [
+        f"pred: {result.get('pred_path') or '(none)'}",
+        f"gt:   {result.get('gt_path')}",
+    ]
+    if result["empty_prediction"]:
+        lines.append("EMPTY PREDICTION: no planar faces to evaluate")
+    lines += [
+        f"points  pred {c['pred_points']}  gt {c['gt_points']}   planes  pred {c['pred_planes']}  gt {c['gt_planes']}",
+        "",
+        f"geometry (threshold {g['threshold_m'] * 100:g} cm)",
+        f"  Acc      {_fmt(g['acc_m'], 100, 2):>8} cm   mean pred->gt",
+        f"  Comp     {_fmt(g['comp_m'], 100, 2):>8} cm   mean gt->pred",
+        f"  Chamfer  {_fmt(g['chamfer_m'], 100, 2):>8} cm",
+        f"  Prec     {_fmt(g['precision']):>8}",
+        f"  Recall   {_fmt(g['recall']):>8}",
+        f"  F-score  {_fmt(g['fscore']):>8}",
+        "segmentation (planar GT points)",
+        f"  RI       {_fmt(s['ri']):>8}   higher is better",
+        f"  VOI      {_fmt(s['voi_bits']):>8}   bits, lower is better "
+        f"(H(G|P) {_fmt(s['h_gt_given_pred_bits'])}, H(P|G) {_fmt(s['h_pred_given_gt_bits'])})",
+        f"  SC       {_fmt(s['sc']):>8}   higher is better "
+        f"(GT by pred {_fmt(s['sc_gt_covered_by_pred'])}, pred by GT {_fmt(s['sc_pred_covered_by_gt'])})",
+        f"per plane ({p['n_planes']} largest GT planes, of top {p['top_k']})",
+        f"  Fidelity {_fmt(p['fidelity_m'], 100, 2):>8} cm   GT plane -> matched pred plane",
+        f"  Accuracy {_fmt(p['accuracy_m'], 100, 2):>8} cm   matched pred plane -> GT plane",
+        f"  Chamfer  {_fmt(p['planar_chamfer_m'], 100, 2):>8} cm",
+    ]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .loading import load_ground_truth, load_prediction, write_json_atomic
+    from .metrics import evaluate_meshes
+
+    gt = load_ground_truth(args.gt)
+    pred = load_prediction(args.pred)
+    result = evaluate_meshes(
+        pred.vertices, pred.faces, pred.face_labels,
+        gt.vertices, gt.faces, gt.face_labels,
+        density_per_m2=args.density, voxel_m=args.voxel, threshold_m=args.threshold,
+        top_k=args.top_k, seed=args.seed,
+    )
+    result["pred_path"] = None if pred.path is None else str(pred.path)
+    result["gt_path"] = str(gt.path)
+    text = json.dumps(result, indent=2, allow_nan=False)
+    if args.out:
+        write_json_atomic(args.out, text + "\n")
+    print(text if args.json else format_table(result))
+    return 0
