@@ -1,0 +1,78 @@
+"""``open_sequence``: open any supported posed-sequence input as a FrameSequence.
+
+Each layout is a (name, description, detect, opener) entry of ``LAYOUTS``; the first whose
+``detect(path)`` is true opens the input. Other readers plug in with ``register_layout``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import InputError
+from .frames import FrameSequence
+from .scannet import open_scannet_sequence
+
+
+@dataclass(frozen=True)
+class Layout:
+    name: str
+    #: what the detector looks for, in words (shown when nothing matches)
+    description: str
+    detect: Callable[[Path], bool]
+    opener: Callable[..., FrameSequence]
+
+
+def _is_scannet_folder(path: Path) -> bool:
+    # any of the layout's folders is enough: the reader then names what is missing
+    return path.is_dir() and any((path / sub).is_dir() for sub in ("color", "pose", "intrinsic"))
+
+
+LAYOUTS: list[Layout] = [
+    Layout(
+        name="scannet",
+        description="a ScanNet-layout folder: color/ and pose/ subfolders and intrinsic/intrinsic_color.txt",
+        detect=_is_scannet_folder,
+        opener=open_scannet_sequence,
+    ),
+]
+
+
+def register_layout(layout: Layout, *, first: bool = False) -> None:
+    """Add a reader; ``first`` puts it ahead of the others (for more specific detectors)."""
+    if first:
+        LAYOUTS.insert(0, layout)
+    else:
+        LAYOUTS.append(layout)
+
+
+def detect_layout(path: str | Path) -> Layout | None:
+    """The first layout whose detector accepts ``path``, else None."""
+    path = Path(path)
+    for layout in LAYOUTS:
+        if layout.detect(path):
+            return layout
+    return None
+
+
+def open_sequence(path: str | Path, **kwargs: Any) -> FrameSequence:
+    """Open the posed sequence at ``path`` with the reader of its layout; ``kwargs`` go to that
+    reader (e.g. estimate_up=False). A path to a sequence's own subfolder (e.g. scene/color)
+    opens the sequence. InputError when the path does not exist or no layout is recognised."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("sequence not found", path)
+    layout = detect_layout(path)
+    if layout is None and path.is_dir() and path.name in ("color", "pose", "depth", "intrinsic"):
+        parent_layout = detect_layout(path.parent)
+        if parent_layout is not None:
+            path, layout = path.parent, parent_layout
+    if layout is None:
+        looked_for = "; ".join(layout.description for layout in LAYOUTS)
+        found = ""
+        if path.is_dir():
+            entries = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir() if not p.name.startswith("."))
+            found = f"; found {', '.join(entries[:10]) + (' ...' if len(entries) > 10 else '') if entries else 'an empty folder'}"
+        raise InputError(f"not a recognised posed-sequence input: looked for {looked_for}{found}", path)
+    return layout.opener(path, **kwargs)
