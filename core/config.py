@@ -18,6 +18,42 @@ class DetectConfig:
     min_voxels: int = 40
     #: smallest plane kept, in square metres
     min_area_m2: float = 0.04
+    #: neighbours of a point used for its PCA normal
+    normal_neighbours: int = 20
+    #: radius of the PCA neighbourhood, in voxels
+    normal_radius_voxels: float = 2.5
+    #: two points are adjacent closer than this, in voxels (the 26-neighbourhood reaches sqrt(3) = 1.73;
+    #: 2.5 also bridges holes one voxel wide, as TSDF and stereo surfaces have)
+    adjacency_radius_voxels: float = 2.5
+    #: max angle between adjacent PCA normals for the two points to seed a region together, degrees
+    seed_angle_deg: float = 12.0
+    #: max distance of an adjacent point to a point's tangent plane to seed a region, metres
+    seed_distance_m: float = 0.02
+    #: max surface variation (smallest / summed eigenvalue of the local covariance) of a seed point
+    seed_max_variation: float = 0.05
+    #: smallest seed region, in voxels
+    min_seed_voxels: int = 10
+    #: rounds of refit / merge / regrow
+    refine_iterations: int = 5
+    #: label growth steps per round (one ring of adjacent voxels each)
+    grow_steps: int = 2
+    #: Huber scale of the robust plane refit, metres
+    huber_scale_m: float = 0.01
+    #: a region whose plane has fewer than this fraction of its points within split_distance_m ...
+    split_min_inlier_fraction: float = 0.85
+    #: ... is split: only the inliers of its best RANSAC plane stay, metres
+    split_distance_m: float = 0.025
+    #: adjacent regions merge when their normals are within this angle, degrees
+    merge_angle_deg: float = 8.0
+    #: ... and their border points lie within this mean distance of the other plane, metres
+    merge_distance_m: float = 0.02
+    #: reject a plane whose RMS point-to-plane distance exceeds this, metres
+    max_rms_m: float = 0.02
+    #: reject a plane bent tighter than this (largest |principal curvature|, from how its point normals
+    #: turn across it), 1/metres: 1.0 rejects cylinders and spheres of radius under 1 m
+    max_curvature_per_m: float = 1.0
+    #: reject a plane whose median angle between point normals and the plane normal exceeds this, degrees
+    max_normal_spread_deg: float = 10.0
 
 
 @dataclass
@@ -34,6 +70,25 @@ class TrackConfig:
     merge_angle_deg: float = 10.0
     #: ... and whose offsets are within this distance, metres, and that touch
     merge_offset_m: float = 0.05
+    #: ... and that touch in at least this many voxel pairs (26-neighbourhood)
+    merge_min_contact_voxels: int = 3
+    #: ... and whose union fits one plane with at most this RMS distance, metres
+    merge_max_rms_m: float = 0.025
+    #: a voxel owned by another plane changes owner only if its new point is this much closer
+    #: to the new plane than to the owner's plane, metres
+    steal_margin_m: float = 0.01
+    #: support points farther than this from their refitted plane are dropped, metres
+    max_support_distance_m: float = 0.06
+    #: an unmatched fragment plane becomes a map plane only with at least this many free voxels
+    min_new_plane_voxels: int = 10
+    #: Huber scale of the robust refit of map planes, metres
+    huber_scale_m: float = 0.01
+    #: labels: a plane is horizontal / vertical within this angle, degrees
+    label_angle_deg: float = 20.0
+    #: labels: floor / ceiling candidates need at least this area, square metres
+    label_min_area_m2: float = 0.5
+    #: labels: a vertical plane is a wall from this area on, square metres
+    label_wall_min_area_m2: float = 1.5
 
 
 @dataclass
@@ -46,6 +101,41 @@ class MeshConfig:
     texel_size_m: float = 0.01
     #: largest texture side of one plane, pixels
     max_texture_px: int = 2048
+    #: spacing of the planes' support points, metres; None = estimated from the points
+    support_spacing_m: float | None = None
+    #: gaps in a plane's support up to about this wide are bridged (morphological close), metres
+    close_gaps_m: float = 0.08
+    #: holes in a plane's support smaller than this are filled, square metres
+    min_hole_area_m2: float = 0.05
+    #: at most this many holes (the largest) per plane
+    max_holes: int = 8
+    #: outline edges within this angle of the plane's dominant direction (or its right angle)
+    #: are made exactly parallel to it, degrees
+    regularise_angle_deg: float = 12.0
+    #: most vertices of a plane's outer boundary (the tolerance grows until it fits)
+    max_polygon_vertices: int = 16
+    #: outline edges this close to a neighbouring plane's intersection line are moved onto it, metres
+    snap_distance_m: float = 0.10
+    #: only planes at least this far from parallel are snapped to each other, degrees
+    snap_min_angle_deg: float = 30.0
+    #: margin around each plane's texture, texels
+    texture_padding_px: int = 2
+    #: gap between charts in the single-texture atlas, texels
+    atlas_padding_px: int = 4
+    #: largest side of the single-texture atlas, pixels (it is scaled down beyond)
+    max_atlas_px: int = 8192
+    #: a texel counts as seen by a view when it is at most this far behind the rendered
+    #: plane depth (and the sensor depth, when there is one), metres (plus 1 % of the depth)
+    occlusion_tolerance_m: float = 0.03
+    #: view weights are raised to this power before blending: higher = closer to best-view-only
+    blend_power: float = 4.0
+    #: views that see a texel at a grazing angle (cosine below this) are not used
+    min_view_cosine: float = 0.15
+    #: weights fade to zero within this fraction of the image width of the image border and of
+    #: depth discontinuities, which hides seams
+    feather_fraction: float = 0.06
+    #: per-view colour gains from overlaps (exposure / white balance compensation)
+    exposure_compensation: bool = True
 
 
 @dataclass
@@ -66,6 +156,10 @@ class ReconConfig:
     voxel_size_m: float = 0.04
     #: depth range of the fragment volume, metres; None = 3.0 for RGB-only backends, 4.5 for depth input
     max_depth_m: float | None = None
+    #: TSDF truncation distance, in voxels (the paper's 3 voxels = 12 cm at 4 cm)
+    tsdf_truncation_voxels: float = 3.0
+    #: read at most this many frames of the sequence (None = all)
+    max_frames: int | None = None
     detect: DetectConfig = field(default_factory=DetectConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)

@@ -143,7 +143,7 @@ def test_depth_intrinsics_derived_given_or_equal(tmp_path):
     seq = open_scannet_sequence(make_scene(tmp_path / "a"))
     expected = scale_intrinsics(K_COLOR, (W, H), (DW, DH))
     assert np.allclose(seq.K_depth, expected)
-    assert np.allclose(expected, [[15.0, 0, 7.5], [0, 15.5, 5.5], [0, 0, 1]])  # pixel-centre scaling
+    assert np.allclose(expected, [[15.0, 0, 7.75], [0, 15.5, 5.75], [0, 0, 1]])  # corner-origin scaling
     assert np.allclose(seq.frame(0).K_depth, expected)
 
     K_depth = np.array([[14.0, 0, 8.0], [0, 14.5, 6.0], [0, 0, 1]])

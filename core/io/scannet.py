@@ -167,16 +167,19 @@ def read_intrinsics_file(path: str | Path) -> np.ndarray:
 
 
 def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K of an image of ``from_size`` (width, height) resized to ``to_size``: focal lengths scale
-    with the size, principal points as pixel centres, c' = (c + 0.5) * s - 0.5 (as cv2.resize)."""
+    """K of an image of ``from_size`` (width, height) resized to ``to_size``.
+
+    The engine's pixel convention: image coordinates are continuous with the origin at the
+    upper-left image corner, so the upper-left pixel's centre is (0.5, 0.5) (as COLMAP and
+    nerfstudio). Focal lengths and principal points then both scale with the size."""
     sx = to_size[0] / from_size[0]
     sy = to_size[1] / from_size[1]
     out = np.array(K, dtype=np.float64, copy=True)
     out[0, 0] *= sx
     out[0, 1] *= sx
-    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[0, 2] *= sx
     out[1, 1] *= sy
-    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    out[1, 2] *= sy
     return out
 
 

@@ -1,0 +1,151 @@
+"""The benchmark: synthetic rooms not used while tuning, every backend and peer, one table.
+
+Every reconstruction runs in its own process so that its peak memory (max RSS)
+is its own. Scenes are generated once into ``scenes_dir`` and reused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import PlanarReconError
+
+CLI = [sys.executable, "-m", "planarrecon_blender.core.cli"]
+
+
+@dataclass
+class Row:
+    """One method on one scene."""
+
+    method: str
+    scene: str
+    metrics: dict[str, Any]
+    ms_per_keyframe: dict[str, float] = field(default_factory=dict)
+    peak_mb: float | None = None
+    n_planes: int = 0
+    n_keyframes: int = 0
+    note: str = ""
+
+
+def run_measured(cmd: list[str], log_path: Path) -> tuple[int, float, float]:
+    """Run ``cmd``; returns (exit code, wall seconds, peak RSS in MB of that process)."""
+    t0 = time.perf_counter()
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    code = os.waitstatus_to_exitcode(status)
+    proc.returncode = code
+    return code, wall, usage.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
+
+
+def ensure_scene(scenes_dir: Path, seed: int, frames: int, size: str, log_dir: Path) -> Path:
+    """Generate synth scene ``seed`` unless it is already there."""
+    scene = scenes_dir / f"seed{seed:04d}_{frames}f_{size}"
+    if (scene / "gt" / "mesh.ply").exists():
+        return scene
+    code, wall, _ = run_measured(CLI + ["synth", "--seed", str(seed), "--out", str(scene), "--frames", str(frames),
+                                        "--size", size], log_dir / f"synth_{seed}.log")
+    if code != 0:
+        raise PlanarReconError(f"synth of seed {seed} failed (log: {log_dir / f'synth_{seed}.log'})")
+    print(f"  generated {scene.name} in {wall:.0f} s", flush=True)
+    return scene
+
+
+def evaluate(pred_dir: Path, scene: Path) -> dict[str, Any]:
+    """The metrics of ``planarrecon eval`` for one prediction folder."""
+    from ..eval.loading import load_ground_truth, load_prediction
+    from ..eval.metrics import evaluate_meshes
+
+    gt = load_ground_truth(scene)
+    pred = load_prediction(pred_dir)
+    return evaluate_meshes(pred.vertices, pred.faces, pred.face_labels, gt.vertices, gt.faces, gt.face_labels)
+
+
+def summarise_metrics(result: dict[str, Any]) -> dict[str, Any]:
+    g, s, p = result["geometry"], result["segmentation"], result["per_plane"]
+    return {"F": g["fscore"], "P": g["precision"], "R": g["recall"], "Acc_cm": _cm(g["acc_m"]),
+            "Comp_cm": _cm(g["comp_m"]), "VOI": s["voi_bits"], "RI": s["ri"], "SC": s["sc"],
+            "plane_chamfer_cm": _cm(p.get("planar_chamfer_m"))}
+
+
+def _cm(x):
+    return None if x is None else 100.0 * x
+
+
+def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extra: list[str]) -> Row:
+    """Reconstruct ``scene`` with ``backend`` in a child process, then evaluate."""
+    out = out_root / scene.name / backend
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = CLI + ["reconstruct", str(scene), "--out", str(out), "--geometry", backend, "--device", device,
+                 "--quiet", "--save-surface"] + extra
+    code, wall, peak = run_measured(cmd, out / "reconstruct.log")
+    if code != 0:
+        return Row(backend, scene.name, {}, note=f"failed (exit {code}, see {out / 'reconstruct.log'})")
+    info = json.loads((out / "planes.json").read_text())
+    timings = info.get("timings", {})
+    n_kf = max(1, int(timings.get("keyframes", 0) or 0))
+    stages = {k[:-3] if k.endswith("_ms") else k: v / n_kf for k, v in timings.get("stages_ms", {}).items()}
+    stages["total"] = float(timings.get("total_ms", wall * 1000.0)) / n_kf
+    return Row(backend, scene.name, summarise_metrics(evaluate(out, scene)), stages, peak,
+               len(info.get("planes", [])), n_kf)
+
+
+def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:
+    """Open3D peers on the fused surface our depth backend saw (``surface.npz``)."""
+    from ..io.export import write_planes_mesh_ply, build_meshes
+    from . import peers
+
+    src = out_root / scene.name / ours.method
+    surf = np.load(src / "surface.npz")
+    points, normals = surf["points"].astype(np.float64), surf["normals"].astype(np.float64)
+    rows = []
+    for name, fn in (("o3d-seq-ransac", peers.sequential_ransac), ("o3d-planar-patches", peers.planar_patches)):
+        planes, seconds = fn(points, normals)
+        out = out_root / scene.name / name
+        out.mkdir(parents=True, exist_ok=True)
+        meshes, _ = build_meshes(planes)
+        write_planes_mesh_ply(out / "planes_mesh.ply", meshes)
+        ms = {"detect+track": 1000.0 * seconds / max(1, ours.n_keyframes)}
+        rows.append(Row(name, scene.name, summarise_metrics(evaluate(out, scene)), ms, None, len(planes),
+                        ours.n_keyframes, note=f"on {len(points)} fused surface points of '{ours.method}'"))
+    return rows
+
+
+def median_table(rows: list[Row]) -> str:
+    """Markdown table: per method, the median over scenes of every column."""
+    methods = list(dict.fromkeys(r.method for r in rows))
+    cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm"]
+    stage_cols = list(dict.fromkeys(k for r in rows for k in r.ms_per_keyframe))
+    head = ["method", "scenes"] + cols + [f"ms/kf {s}" for s in stage_cols] + ["peak MB", "planes"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in methods:
+        mine = [r for r in rows if r.method == m and r.metrics]
+        if not mine:
+            lines.append(f"| {m} | 0 | " + " | ".join("-" for _ in head[2:]) + " |")
+            continue
+
+        def med(values):
+            values = [v for v in values if v is not None]
+            return statistics.median(values) if values else None
+
+        cells = [m, str(len(mine))]
+        cells += [_f(med([r.metrics.get(c) for r in mine])) for c in cols]
+        cells += [_f(med([r.ms_per_keyframe.get(s) for r in mine]), 1) for s in stage_cols]
+        cells += [_f(med([r.peak_mb for r in mine]), 0), _f(med([r.n_planes for r in mine]), 0)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _f(x, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"

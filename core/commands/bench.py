@@ -1,0 +1,56 @@
+"""``planarrecon bench``: speed and quality on held-out synthetic rooms, peers side by side.
+
+The scenes are generated with seeds that were never used while tuning (1000 and
+up by default), reconstructed with each backend in its own process (so peak
+memory is that run's), scored with the metrics of ``planarrecon eval``, and the
+Open3D peers are run on the very surface points our depth backend fused. One
+markdown table of medians over the scenes is printed (and written with --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenes-dir", default="out/bench/scenes", help="where synth scenes are made and reused")
+    parser.add_argument("--work-dir", default="out/bench/runs", help="reconstructions and logs")
+    parser.add_argument("--seeds", default="1001,1002,1003", help="comma-separated synth seeds (held out from tuning)")
+    parser.add_argument("--frames", type=int, default=120, help="frames per synth scene")
+    parser.add_argument("--size", default="640x480", help="synth image size WxH")
+    parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
+    parser.add_argument("--no-peers", action="store_true", help="skip the Open3D peers")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--out", metavar="FILE", help="also write the table and the per-scene rows (JSON) here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from ..bench import runner
+
+    scenes_dir, work = Path(args.scenes_dir), Path(args.work_dir)
+    scenes_dir.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    rows = []
+    for seed in seeds:
+        print(f"scene seed {seed}", flush=True)
+        scene = runner.ensure_scene(scenes_dir, seed, args.frames, args.size, work)
+        for backend in backends:
+            row = runner.reconstruct_row(scene, work, backend, args.device, [])
+            rows.append(row)
+            print(f"  {backend}: {row.metrics or row.note}", flush=True)
+            if backend == "depth" and row.metrics and not args.no_peers:
+                for peer in runner.peer_rows(scene, work, row):
+                    rows.append(peer)
+                    print(f"  {peer.method}: {peer.metrics}", flush=True)
+    table = runner.median_table(rows)
+    print()
+    print(table)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"table": table, "rows": [asdict(r) for r in rows]}, indent=1))
+    return 0

@@ -1,0 +1,151 @@
+"""``planarrecon reconstruct SEQ --out DIR``: posed sequence -> planes.json, planes.ply, planes_mesh.ply.
+
+Ctrl-C stops the run and still writes the planes built so far.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("sequence", metavar="SEQ", help="posed sequence (e.g. a ScanNet-layout folder)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument("--geometry", default="auto", choices=["depth", "mvs", "neural", "auto"],
+                        help="fragment geometry backend (default auto: depth when the input has depth, else mvs)")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="read only the first N frames")
+    parser.add_argument("--voxel-size", type=float, default=None, metavar="M", help="finest voxel size, metres (0.04)")
+    parser.add_argument("--max-depth", type=float, default=None, metavar="M",
+                        help="depth range of the fragment volume, metres (default 4.5 with depth, 3.0 RGB-only)")
+    parser.add_argument("--keyframe-translation", type=float, default=None, metavar="M",
+                        help="keyframe after moving this far, metres (0.1)")
+    parser.add_argument("--keyframe-rotation", type=float, default=None, metavar="DEG",
+                        help="keyframe after turning this much, degrees (15)")
+    parser.add_argument("--fragment-keyframes", type=int, default=None, metavar="N", help="keyframes per fragment (9)")
+    parser.add_argument("--no-upright", action="store_true",
+                        help="do not estimate the up axis; keep the input's world as it is")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="CPU threads for torch (default: torch's choice; 1 is much faster on a busy machine)")
+    parser.add_argument("--save-surface", action="store_true",
+                        help="also write surface.npz: every fragment's surface points, normals, weights, fragment")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace):
+    from ..config import ReconConfig
+
+    cfg = ReconConfig(geometry=args.geometry, device=args.device, max_frames=args.max_frames)
+    if args.voxel_size is not None:
+        if not args.voxel_size > 0:
+            raise SystemExit("planarrecon reconstruct: --voxel-size must be positive")
+        cfg.voxel_size_m = float(args.voxel_size)
+    if args.max_depth is not None:
+        if not args.max_depth > 0:
+            raise SystemExit("planarrecon reconstruct: --max-depth must be positive")
+        cfg.max_depth_m = float(args.max_depth)
+    if args.keyframe_translation is not None:
+        cfg.keyframe_translation_m = float(args.keyframe_translation)
+    if args.keyframe_rotation is not None:
+        cfg.keyframe_rotation_deg = float(args.keyframe_rotation)
+    if args.fragment_keyframes is not None:
+        if args.fragment_keyframes < 1:
+            raise SystemExit("planarrecon reconstruct: --fragment-keyframes must be >= 1")
+        cfg.fragment_keyframes = int(args.fragment_keyframes)
+    return cfg
+
+
+def summary_lines(result, paths: dict) -> list[str]:
+    t = result.timings
+    per = t["per_keyframe_ms"]
+    labels: dict[str, int] = {}
+    for p in result.planes:
+        labels[p.label] = labels.get(p.label, 0) + 1
+    label_text = ", ".join(f"{k} {v}" for k, v in sorted(labels.items())) or "none"
+    state = "cancelled" if result.cancelled else ("complete" if result.complete else "interrupted")
+    lines = [
+        f"{len(result.planes)} planes ({label_text}); {t['keyframes']} keyframes in {t['fragments']} fragments "
+        f"from {t['frames_read']}/{t['frames_total']} frames ({state}); geometry: {result.backend}",
+        f"time {t['total_ms'] / 1000:.1f} s; per keyframe {per['total']:.0f} ms (load {per['load']:.0f}, "
+        f"geometry {per['geometry']:.0f}, detect {per['detect']:.0f}, track {per['track']:.0f})",
+    ]
+    lines += [f"wrote {p}" for p in paths.values()]
+    return lines
+
+
+def surface_npz_bytes(chunks: list[tuple]) -> bytes:
+    """surface.npz content from (fragment index, points, normals, weights) chunks: points (N, 3)
+    float32 world metres, normals (N, 3), weights (N,), fragment (N,) int32 index of the fragment."""
+    import io
+
+    import numpy as np
+
+    chunks = [c for c in chunks if c[1] is not None]
+    buf = io.BytesIO()
+    np.savez(buf,
+             points=np.concatenate([c[1] for c in chunks]) if chunks else np.zeros((0, 3), np.float32),
+             normals=np.concatenate([c[2] for c in chunks]) if chunks else np.zeros((0, 3), np.float32),
+             weights=np.concatenate([c[3] for c in chunks]) if chunks else np.zeros(0, np.float32),
+             fragment=(np.concatenate([np.full(len(c[1]), c[0], np.int32) for c in chunks]) if chunks
+                       else np.zeros(0, np.int32)))
+    return buf.getvalue()
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    from tqdm import tqdm
+
+    from ..io.export import write_bytes_atomic, write_outputs
+    from ..io.open import open_sequence
+    from .. import pipeline as pipeline_module
+    from ..pipeline import Reconstructor
+
+    cfg = config_from_args(args)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit("planarrecon reconstruct: --threads must be >= 1")
+        import torch
+
+        torch.set_num_threads(int(args.threads))
+    sequence = open_sequence(args.sequence, **({"estimate_up": False} if args.no_upright else {}))
+    reconstructor = Reconstructor(cfg)
+    total = len(sequence) if cfg.max_frames is None else min(len(sequence), max(0, cfg.max_frames))
+    bar = tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
+
+    class _TqdmHandler(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            tqdm.write(f"warning: {record.getMessage()}", file=sys.stderr)
+
+    handler = _TqdmHandler(level=logging.WARNING)
+    pipeline_logger = logging.getLogger(pipeline_module.__name__)
+    pipeline_logger.addHandler(handler)
+    pipeline_logger.propagate = False
+    interrupted = False
+    surface_chunks: list = []
+    try:
+        for update in reconstructor.run(sequence):
+            if args.save_surface:
+                surface_chunks.append((update.fragment_index, update.surface_points, update.surface_normals,
+                                       update.surface_weights))
+            bar.update(update.frames_done - bar.n)
+            bar.set_postfix(fragment=update.fragment_index, planes=len(update.planes),
+                            ms=f"{update.timings_ms['total']:.0f}")
+        bar.update(reconstructor.frames_done - bar.n)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        pipeline_logger.removeHandler(handler)
+        pipeline_logger.propagate = True
+    result = reconstructor.result
+    if interrupted:
+        print(f"interrupted: writing the {len(result.planes)} planes built so far", file=sys.stderr)
+    paths = write_outputs(result, args.out)
+    if args.save_surface:
+        paths["surface.npz"] = write_bytes_atomic(Path(args.out) / "surface.npz", surface_npz_bytes(surface_chunks))
+    for line in summary_lines(result, paths):
+        print(line)
+    return 130 if interrupted else 0

@@ -1,0 +1,389 @@
+"""The incremental reconstruction loop: one update per fragment.
+
+    reconstructor = Reconstructor(config)
+    for update in reconstructor.run(sequence):
+        ...                              # show update.planes, update.added, ...
+    result = reconstructor.result        # also valid after a cancel or a KeyboardInterrupt
+
+Per fragment (``config.fragment_keyframes`` consecutive keyframes; the tail one is shorter):
+  geometry  the backend's sparse TSDF volume (depth: fuse the depth maps; mvs: plane-sweep
+            depth from the RGB keyframes, then fuse), clipped to the fragment box, and the
+            surface points on its zero crossing (core.geometry)
+  detect    plane instances of the fragment (core.detect.planes.detect_fragment_planes)
+  track     matching and fusion into the global plane map (core.track.plane_map.PlaneMap)
+Frames are streamed: poses decide keyframes, and only keyframes are loaded.
+The work per fragment depends on the fragment, not on how large the map already is
+(apart from the tracker's own matching).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from .config import ReconConfig
+from .errors import InputError, PlanarReconError
+from .geometry.fragments import FragmentBounds, fragment_bounds
+from .geometry.keyframes import KeyframeSelector
+from .geometry.surface import surface_points
+from .geometry.tsdf import DepthView, SparseVolume, integrate_tsdf
+from .io.frames import Frame, FrameSequence
+from .planes import Plane
+
+logger = logging.getLogger(__name__)
+
+GEOMETRY_BACKENDS = ("depth", "mvs", "neural", "auto")
+#: stages timed per fragment, milliseconds
+STAGES = ("load", "geometry", "detect", "track")
+
+
+@dataclass
+class FragmentUpdate:
+    """What one fragment changed. ``planes`` is a snapshot of the whole map after this fragment."""
+
+    fragment_index: int
+    #: frame indices (into the sequence) of this fragment's keyframes
+    keyframe_indices: list[int]
+    #: frames of the sequence read so far, and in all
+    frames_done: int
+    frames_total: int
+    planes: list[Plane]
+    added: list[int]
+    updated: list[int]
+    removed: list[int]
+    #: per stage ('load', 'geometry', 'detect', 'track') and 'total', milliseconds
+    timings_ms: dict[str, float]
+    #: surface points handed to detection, and planes detected in this fragment
+    n_surface_points: int = 0
+    n_fragment_planes: int = 0
+    #: the fragment's surface points handed to detection: (N, 3) float32 world metres, unit normals, weights
+    surface_points: np.ndarray | None = None
+    surface_normals: np.ndarray | None = None
+    surface_weights: np.ndarray | None = None
+    #: warnings about this fragment (no valid depth, no planes, ...)
+    messages: list[str] = field(default_factory=list)
+    bounds: FragmentBounds | None = None
+
+
+@dataclass
+class ReconstructionResult:
+    """The global plane map and how it was made (planes as the map labelled them)."""
+
+    planes: list[Plane]
+    keyframe_indices: list[int]
+    world_from_input: np.ndarray
+    config: ReconConfig
+    #: total_ms (wall time of the run, the caller's time between updates included), engine_ms (sum of
+    #: the stages), stages_ms (per stage), per_keyframe_ms (per stage, and 'total' = engine_ms /
+    #: keyframes), keyframes, fragments, frames_read, frames_total
+    timings: dict[str, Any]
+    backend: str = ""
+    sequence_name: str = ""
+    cancelled: bool = False
+    #: True when every frame of the sequence was processed
+    complete: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+
+def resolve_backend(requested: str, has_depth: bool) -> str:
+    """The geometry backend to run: 'depth' or 'mvs' (PlanarReconError/InputError otherwise)."""
+    name = (requested or "auto").lower()
+    if name not in GEOMETRY_BACKENDS:
+        raise PlanarReconError(f"unknown geometry backend {requested!r}; choose one of {', '.join(GEOMETRY_BACKENDS)}")
+    if name == "neural":
+        raise PlanarReconError("geometry backend 'neural' is not available yet; use 'depth' (input with depth) "
+                               "or 'mvs' (RGB only), or 'auto'")
+    if name == "auto":
+        return "depth" if has_depth else "mvs"
+    return name
+
+
+def resolve_device(requested: str) -> str:
+    """'cpu' or 'cuda' (PlanarReconError when CUDA is asked for but torch has none)."""
+    import torch
+
+    name = (requested or "cpu").lower()
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise PlanarReconError(f"device {requested!r} requested but this torch build has no usable CUDA; "
+                                   "use --device cpu")
+        return name
+    if name != "cpu":
+        raise PlanarReconError(f"unknown device {requested!r}; choose cpu or cuda")
+    return "cpu"
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+
+
+def _depth_views(frames: list[Frame]) -> list[DepthView]:
+    """The depth maps of the keyframes (frames without depth are left out)."""
+    views = []
+    for f in frames:
+        if f.depth_m is None:
+            continue
+        K = f.K_depth
+        if K is None:
+            if f.depth_m.shape[:2] != f.color.shape[:2]:
+                raise InputError(f"frame {f.name}: depth is {f.depth_m.shape[1]}x{f.depth_m.shape[0]} but no depth "
+                                 "intrinsics were given and the color image differs in size")
+            K = f.K_color
+        views.append(DepthView(np.asarray(f.depth_m, np.float32), np.asarray(K, np.float64), f.pose))
+    return views
+
+
+def _mvs_views(frames: list[Frame], device: str, max_depth_m: float) -> list[DepthView]:
+    """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution."""
+    try:
+        from .geometry.mvs import estimate_depth_maps
+    except ImportError as exc:
+        raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
+    depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames],
+                                 [f.pose for f in frames], device=device, max_depth_m=max_depth_m)
+    return [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
+            for d, f in zip(depths, frames)]
+
+
+def _default_detector() -> Callable:
+    from .detect.planes import detect_fragment_planes
+
+    return detect_fragment_planes
+
+
+def _default_plane_map(voxel_size_m: float, track_config: Any) -> Any:
+    from .track.plane_map import PlaneMap
+
+    return PlaneMap(voxel_size_m, track_config)
+
+
+def _ids(changes: Any, name: str) -> list[int]:
+    if changes is None:
+        return []
+    value = changes.get(name, []) if isinstance(changes, dict) else getattr(changes, name, [])
+    return [int(i) for i in (value or [])]
+
+
+def _snapshot(planes: list[Plane]) -> list[Plane]:
+    """Shallow copies (arrays shared, lists copied) so later map changes do not alter a snapshot."""
+    out = []
+    for p in planes:
+        q = copy.copy(p)
+        q.fragments_seen = list(p.fragments_seen)
+        out.append(q)
+    return out
+
+
+class Reconstructor:
+    """Incremental PlanarRecon: ``run(sequence)`` yields a FragmentUpdate per fragment.
+
+    ``detector`` / ``plane_map`` replace core.detect's ``detect_fragment_planes`` and
+    core.track's ``PlaneMap(voxel_size_m, config.track)`` (for tests and experiments).
+    """
+
+    def __init__(self, config: ReconConfig | None = None, *, detector: Callable | None = None,
+                 plane_map: Any = None):
+        self.config = config or ReconConfig()
+        self._detector = detector
+        self._plane_map_arg = plane_map
+        self.plane_map: Any = None
+        self.backend = ""
+        self.device = ""
+        self._reset(None)
+
+    # -------------------------------------------------------------------------------- state
+
+    def _reset(self, sequence: FrameSequence | None) -> None:
+        self.keyframe_indices: list[int] = []
+        self.warnings: list[str] = []
+        self.stage_ms = {s: 0.0 for s in STAGES}
+        self.n_fragments = 0
+        self.frames_done = 0
+        self.frames_total = 0
+        self.cancelled = False
+        self.complete = False
+        self._t_start: float | None = None
+        self._t_end: float | None = None
+        self._sequence_name = getattr(sequence, "name", "") if sequence is not None else ""
+        self._world_from_input = (np.asarray(getattr(sequence, "world_from_input", np.eye(4)), float)
+                                  if sequence is not None else np.eye(4))
+
+    def _warn(self, message: str, update_messages: list[str] | None = None) -> None:
+        logger.warning(message)
+        self.warnings.append(message)
+        if update_messages is not None:
+            update_messages.append(message)
+
+    def _planes(self) -> list[Plane]:
+        return list(self.plane_map.planes()) if self.plane_map is not None else []
+
+    @property
+    def result(self) -> ReconstructionResult:
+        """The map built so far (copies of the map's planes) and the run's timings."""
+        planes = _snapshot(self._planes())
+        end = self._t_end if self._t_end is not None else time.perf_counter()
+        total_ms = 1000.0 * (end - self._t_start) if self._t_start is not None else 0.0
+        nk = len(self.keyframe_indices)
+        engine_ms = sum(self.stage_ms.values())
+        per_kf = {s: (v / nk if nk else 0.0) for s, v in self.stage_ms.items()}
+        per_kf["total"] = engine_ms / nk if nk else 0.0
+        timings = {
+            "total_ms": total_ms,
+            "engine_ms": engine_ms,
+            "stages_ms": dict(self.stage_ms),
+            "per_keyframe_ms": per_kf,
+            "keyframes": nk,
+            "fragments": self.n_fragments,
+            "frames_read": self.frames_done,
+            "frames_total": self.frames_total,
+        }
+        return ReconstructionResult(planes=planes, keyframe_indices=list(self.keyframe_indices),
+                                    world_from_input=self._world_from_input.copy(), config=self.config,
+                                    timings=timings, backend=self.backend, sequence_name=self._sequence_name,
+                                    cancelled=self.cancelled, complete=self.complete, warnings=list(self.warnings))
+
+    # -------------------------------------------------------------------------------- loop
+
+    def run(self, sequence: FrameSequence, cancel: Callable[[], bool] | None = None) -> Iterator[FragmentUpdate]:
+        """Stream the sequence and yield one FragmentUpdate per fragment.
+
+        ``cancel()`` is checked before every frame and between fragments; when it returns True
+        the loop stops cleanly (the unfinished fragment is dropped) and ``result`` keeps the
+        map built so far, with ``result.cancelled`` set.
+        """
+        cfg = self.config
+        self._reset(sequence)
+        self.backend = resolve_backend(cfg.geometry, bool(sequence.has_depth))
+        if self.backend == "depth" and not sequence.has_depth:
+            raise InputError("geometry backend 'depth' needs depth images but this sequence has none; "
+                             "use --geometry mvs or auto", getattr(sequence, "scene_dir", sequence.name))
+        self.device = resolve_device(cfg.device)
+        self.plane_map = self._plane_map_arg if self._plane_map_arg is not None else \
+            _default_plane_map(cfg.voxel_size_m, cfg.track)
+        detector = self._detector or _default_detector()
+
+        n = len(sequence)
+        if cfg.max_frames is not None:
+            n = min(n, max(0, int(cfg.max_frames)))
+        self.frames_total = n
+        if n == 0:
+            raise InputError("the sequence has no frames with a valid pose",
+                             getattr(sequence, "scene_dir", sequence.name))
+        poses = np.asarray(sequence.poses, dtype=np.float64)
+        selector = KeyframeSelector(cfg.keyframe_translation_m, cfg.keyframe_rotation_deg)
+        self._t_start = time.perf_counter()
+        pending: list[Frame] = []
+        pending_idx: list[int] = []
+        load_ms = 0.0
+        try:
+            for i in range(n):
+                if cancel is not None and cancel():
+                    self._cancel(len(pending))
+                    return
+                self.frames_done = i + 1
+                if not selector.feed(i, poses[i]):
+                    continue
+                t0 = time.perf_counter()
+                pending.append(sequence.frame(i))
+                pending_idx.append(i)
+                self.keyframe_indices.append(i)
+                load_ms += 1000.0 * (time.perf_counter() - t0)
+                if len(pending) == cfg.fragment_keyframes:
+                    update = self._process_fragment(pending, pending_idx, load_ms, detector)
+                    pending, pending_idx, load_ms = [], [], 0.0
+                    yield update
+                    if cancel is not None and cancel():
+                        self._cancel(0)
+                        return
+            if pending:
+                if self.n_fragments == 0:
+                    self._warn(f"only {len(pending)} keyframe(s) in the whole sequence (fewer than one fragment of "
+                               f"{cfg.fragment_keyframes}); processing them as one fragment")
+                update = self._process_fragment(pending, pending_idx, load_ms, detector)
+                pending, pending_idx = [], []
+                yield update
+            if len(self.keyframe_indices) == 1:
+                self._warn("the camera never moved more than "
+                           f"{cfg.keyframe_translation_m:g} m or turned more than {cfg.keyframe_rotation_deg:g} deg: "
+                           "a single keyframe was used")
+            self.complete = True
+        finally:
+            # stopped early (cancel, Ctrl-C, an error): the unfinished fragment's keyframes were never fused
+            if pending_idx and not self.complete:
+                del self.keyframe_indices[-len(pending_idx):]
+            self._t_end = time.perf_counter()
+
+    def _cancel(self, dropped_keyframes: int) -> None:
+        self.cancelled = True
+        msg = f"cancelled after {self.frames_done} of {self.frames_total} frames, {self.n_fragments} fragment(s)"
+        if dropped_keyframes:
+            msg += f"; the unfinished fragment ({dropped_keyframes} keyframe(s)) was dropped"
+        logger.info(msg)
+
+    def _process_fragment(self, frames: list[Frame], frame_indices: list[int], load_ms: float,
+                          detector: Callable) -> FragmentUpdate:
+        cfg = self.config
+        index = self.n_fragments
+        messages: list[str] = []
+        timings = {s: 0.0 for s in STAGES}
+        timings["load"] = load_ms
+        vs = float(cfg.voxel_size_m)
+        max_depth = cfg.resolved_max_depth_m(self.backend)
+
+        # geometry: per-keyframe depth -> sparse TSDF volume -> surface points
+        t0 = time.perf_counter()
+        if self.backend == "depth":
+            views = _depth_views(frames)
+        else:
+            views = _mvs_views(frames, self.device, max_depth)
+        if views:
+            sizes = [(v.depth_m.shape[1], v.depth_m.shape[0]) for v in views]
+            bounds = fragment_bounds(np.stack([v.pose_c2w for v in views]), [v.K for v in views], sizes, max_depth, vs)
+            volume = integrate_tsdf(views, vs, cfg.tsdf_truncation_voxels * vs, max_depth, bounds, self.device)
+        else:
+            bounds = None
+            volume = SparseVolume.empty(vs, cfg.tsdf_truncation_voxels * vs)
+        points, normals, weights = surface_points(volume, self.device)
+        _sync(self.device)
+        timings["geometry"] = 1000.0 * (time.perf_counter() - t0)
+
+        added: list[int] = []
+        updated: list[int] = []
+        removed: list[int] = []
+        n_frag_planes = 0
+        if len(points) == 0:
+            what = "valid depth" if volume.is_empty else "surface points"
+            self._warn(f"fragment {index} (frames {frame_indices[0]}-{frame_indices[-1]}): no {what} within "
+                       f"{max_depth:g} m; nothing to detect", messages)
+        else:
+            t0 = time.perf_counter()
+            fragment_planes = detector(points, normals, weights, vs, cfg.detect)
+            timings["detect"] = 1000.0 * (time.perf_counter() - t0)
+            n_frag_planes = len(fragment_planes)
+            if n_frag_planes == 0:
+                self._warn(f"fragment {index} (frames {frame_indices[0]}-{frame_indices[-1]}): no planes detected in "
+                           f"{len(points)} surface points", messages)
+            else:
+                t0 = time.perf_counter()
+                changes = self.plane_map.integrate(fragment_planes, index)
+                timings["track"] = 1000.0 * (time.perf_counter() - t0)
+                added, updated, removed = _ids(changes, "added"), _ids(changes, "updated"), _ids(changes, "removed")
+
+        for s in STAGES:
+            self.stage_ms[s] += timings[s]
+        timings["total"] = sum(timings[s] for s in STAGES)
+        self.n_fragments += 1
+        return FragmentUpdate(fragment_index=index, keyframe_indices=list(frame_indices),
+                              frames_done=self.frames_done, frames_total=self.frames_total,
+                              planes=_snapshot(self._planes()), added=added, updated=updated, removed=removed,
+                              timings_ms=timings, n_surface_points=int(len(points)),
+                              n_fragment_planes=n_frag_planes, surface_points=points, surface_normals=normals,
+                              surface_weights=weights, messages=messages, bounds=bounds)

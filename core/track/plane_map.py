@@ -1,0 +1,415 @@
+"""The global plane map: tracking fragment planes into it and fusing them.
+
+State: a block-sparse voxel hash (voxel -> plane id, one plane per voxel) and, per map plane, its
+support voxels with one fused point each (the running mean of every point observed in that voxel)
+and how often each voxel was observed. Per fragment (``integrate``):
+
+1. the fragment planes are reduced to one point per voxel;
+2. matching: map planes that own a voxel in the one-voxel neighbourhood of those voxels are the only
+   candidates (hash look-ups, never a loop over the map); cost from the voxel overlap (over the
+   smaller plane), the normal angle and the offset between the fragment points and the map plane,
+   gated by TrackConfig; one-to-one assignment (Hungarian), then unassigned fragment planes with a
+   feasible candidate join it (a plane the fragment saw in pieces);
+3. fusion: the fragment points are averaged into the map plane's voxels; a voxel owned by another plane
+   changes owner only if its new point lies clearly closer to the new plane; the plane is refit
+   (robust, Huber) from the union of its support points weighted by observation count, and support
+   points that end up far from it are dropped; unmatched fragment planes become new map planes;
+4. map planes touched by this fragment that touch each other (26-neighbourhood), agree in normal and
+   offset and fit one plane together are merged; the larger, older plane keeps its id.
+
+Planes are ``normal . x + offset = 0``, unit normals, metres, world frame (z up).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import TrackConfig
+from ..planes import Plane
+from .matching import assign, fragment_voxels, match_cost, overlap_table
+from .voxel_grid import BlockVoxelGrid, pack, unpack, voxel_coords
+
+
+@dataclass
+class MapUpdate:
+    """What one ``integrate`` call changed.
+
+    added:      ids of new map planes.
+    updated:    ids of existing planes whose parameters or support changed.
+    removed:    ids of existing planes that disappeared (merged into another, or lost all support).
+    candidates: ids of the map planes the fragment was matched against (found through the voxel hash).
+    matches:    fragment plane index -> map plane id it ended up in (fragment planes that were dropped
+                are absent).
+    """
+
+    added: list[int]
+    updated: list[int]
+    removed: list[int]
+    candidates: list[int] = field(default_factory=list)
+    matches: dict[int, int] = field(default_factory=dict)
+
+
+@dataclass
+class _Record:
+    """A map plane and its support: sorted voxel keys, one fused point per voxel, observation counts."""
+
+    id: int
+    normal: np.ndarray
+    offset: float
+    keys: np.ndarray
+    points: np.ndarray
+    counts: np.ndarray
+    fragments_seen: list[int]
+    cache: Plane | None = None
+
+
+def fit_plane(points: np.ndarray, weights: np.ndarray, reference_normal: np.ndarray, huber_scale_m: float,
+              trim_m: float, iterations: int = 3) -> tuple[np.ndarray, float]:
+    """Robust weighted plane fit (Huber IRLS, points beyond ``trim_m`` ignored); the normal is oriented
+    like ``reference_normal``. Returns (unit normal, offset in metres)."""
+    w = weights.astype(np.float64)
+    n, d = reference_normal, 0.0
+    for it in range(iterations + 1):
+        if it > 0:
+            r = np.abs(points @ n + d)
+            rw = np.minimum(1.0, huber_scale_m / np.maximum(r, 1e-12))
+            rw[r > trim_m] = 0.0
+            w = weights * rw
+            if w.sum() <= 0:
+                break
+        c = (w[:, None] * points).sum(0) / w.sum()
+        q = points - c
+        cov = (w[:, None] * q).T @ q / w.sum()
+        n_new = np.linalg.eigh(cov)[1][:, 0]
+        n = n_new if n_new @ reference_normal >= 0 else -n_new
+        d = float(-n @ c)
+    return n / np.linalg.norm(n), d
+
+
+class PlaneMap:
+    """The incremental global plane map (thread-safe: ``planes()`` may be called from another thread)."""
+
+    def __init__(self, voxel_size_m: float, config: TrackConfig):
+        if not voxel_size_m > 0:
+            raise ValueError(f"voxel size must be positive metres, got {voxel_size_m}")
+        self.voxel_size_m = float(voxel_size_m)
+        self.config = config
+        self._grid = BlockVoxelGrid()
+        self._records: dict[int, _Record] = {}
+        self._next_id = 1
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------------ queries
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def planes(self) -> list[Plane]:
+        """Copies of every map plane (sorted by id), labelled; safe to hand to another thread."""
+        with self._lock:
+            labels = self._labels()
+            return [self._plane_copy(self._records[k], labels[k]) for k in sorted(self._records)]
+
+    def plane(self, plane_id: int) -> Plane:
+        """A copy of one map plane; KeyError if the id is not (or no longer) in the map."""
+        with self._lock:
+            rec = self._records[int(plane_id)]
+            return self._plane_copy(rec, self._labels()[rec.id])
+
+    def _labels(self) -> dict[int, str]:
+        ids = sorted(self._records)
+        recs = [self._records[k] for k in ids]
+        labels = label_planes([r.normal for r in recs], [r.offset for r in recs],
+                              [len(r.keys) * self.voxel_size_m ** 2 for r in recs], self.config)
+        return dict(zip(ids, labels))
+
+    def support_voxels(self, plane_id: int) -> np.ndarray:
+        """Integer voxel coordinates (K, 3) int64 of one plane's support voxels (voxel = floor(x / size))."""
+        with self._lock:
+            return unpack(self._records[int(plane_id)].keys)
+
+    def owner_of(self, points_m: np.ndarray) -> np.ndarray:
+        """Plane id owning the voxel of each world point (0 = none)."""
+        with self._lock:
+            return self._grid.lookup(voxel_coords(points_m, self.voxel_size_m))
+
+    def _plane_copy(self, rec: _Record, label: str) -> Plane:
+        if rec.cache is None:
+            proj = rec.points - (rec.points @ rec.normal + rec.offset)[:, None] * rec.normal[None, :]
+            rec.cache = Plane(id=rec.id, normal=rec.normal.copy(), offset=float(rec.offset),
+                              points=proj.astype(np.float32), support=float(len(rec.keys)),
+                              fragments_seen=list(rec.fragments_seen))
+        c = rec.cache
+        return Plane(id=c.id, normal=c.normal.copy(), offset=c.offset, points=c.points.copy(), support=c.support,
+                     label=label, fragments_seen=list(c.fragments_seen))
+
+    # ------------------------------------------------------------------ integration
+    def integrate(self, fragment_planes: list, fragment_index: int) -> MapUpdate:
+        """Match, fuse and merge the planes of one fragment (``FragmentPlane`` records) into the map."""
+        with self._lock:
+            return self._integrate(fragment_planes, int(fragment_index))
+
+    def _params(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        recs = [self._records[int(i)] for i in ids]
+        if not recs:
+            return np.zeros((0, 3)), np.zeros(0)
+        return np.stack([r.normal for r in recs]), np.array([r.offset for r in recs])
+
+    def _integrate(self, fragment_planes: list, fragment_index: int) -> MapUpdate:
+        cfg = self.config
+        # usable fragment planes (finite parameters, some finite points), with their index in the input
+        orig_index, fps, f_points = [], [], []
+        for k, p in enumerate(fragment_planes):
+            n = np.asarray(p.normal, np.float64).reshape(3)
+            pts = np.asarray(p.points, np.float64).reshape(-1, 3)
+            pts = pts[np.isfinite(pts).all(1)]
+            if len(pts) and np.isfinite(n).all() and np.linalg.norm(n) > 0 and np.isfinite(p.offset):
+                orig_index.append(k)
+                fps.append(p)
+                f_points.append(pts)
+        if not fps:
+            return MapUpdate([], [], [])
+        f_normals = np.stack([np.asarray(p.normal, np.float64).reshape(3) for p in fps])
+        scale = np.linalg.norm(f_normals, axis=1)
+        f_normals /= scale[:, None]
+        f_offsets = np.array([float(p.offset) for p in fps]) / scale
+        fv = fragment_voxels(f_normals, f_offsets, f_points, self.voxel_size_m)
+        f_voxels = np.bincount(fv.plane, minlength=len(fps))
+
+        # ---- matching against the map planes found around the fragment's voxels
+        table = overlap_table(fv, len(fps), self._grid, self._params)
+        target = np.zeros(len(fps), np.int64)
+        primary = np.zeros(len(fps), bool)
+        if len(table.candidates):
+            c_normals, _ = self._params(table.candidates)
+            c_voxels = np.array([len(self._records[int(i)].keys) for i in table.candidates])
+            cost, feasible = match_cost(table, f_normals, f_voxels, c_normals, c_voxels, cfg.match_angle_deg,
+                                        cfg.match_offset_m, cfg.match_min_overlap)
+            column, primary = assign(cost, feasible)
+            target[column >= 0] = table.candidates[column[column >= 0]]
+
+        first_new_id = self._next_id            # ids are never reused: smaller ids existed before
+        touched: set[int] = set()
+        created: set[int] = set()
+        written: list[np.ndarray] = []          # voxel coords written this fragment (for merging)
+        matches: dict[int, int] = {}
+
+        order = np.lexsort((-f_voxels, ~primary, target == 0))   # matched first, primary first, big first
+        starts = np.searchsorted(np.sort(fv.plane), np.arange(len(fps) + 1))
+        by_plane = np.argsort(fv.plane, kind="stable")
+        for i in order.tolist():
+            sel = by_plane[starts[i]:starts[i + 1]]
+            if len(sel) == 0:
+                continue
+            coords, keys, pts = fv.coords[sel], fv.keys[sel], fv.points[sel]
+            tid = int(target[i])
+            n_t, d_t = (self._records[tid].normal, self._records[tid].offset) if tid else (f_normals[i], f_offsets[i])
+            owners = self._grid.lookup(coords).astype(np.int64)
+            take = (owners == 0) | (owners == tid)
+            other = ~take
+            if other.any():
+                oid = np.unique(owners[other])
+                on, od = self._params(oid)
+                k = np.searchsorted(oid, owners[other])
+                d_old = np.abs(np.einsum("vc,vc->v", on[k], pts[other]) + od[k])
+                d_new = np.abs(pts[other] @ n_t + d_t)
+                take[other] = d_new + cfg.steal_margin_m < d_old
+            if not take.any():
+                continue
+            if tid == 0:
+                if take.sum() < cfg.min_new_plane_voxels:
+                    continue
+                tid = self._next_id
+                self._next_id += 1
+                self._records[tid] = _Record(tid, f_normals[i].copy(), float(f_offsets[i]), np.zeros(0, np.int64),
+                                             np.zeros((0, 3)), np.zeros(0), [])
+                created.add(tid)
+            stolen = take & (owners != 0) & (owners != tid)
+            for oid in np.unique(owners[stolen]).tolist():
+                self._remove_voxels(self._records[oid], keys[stolen & (owners == oid)])
+                touched.add(oid)
+            rec = self._records[tid]
+            self._add_observations(rec, keys[take], pts[take])
+            if fragment_index not in rec.fragments_seen:
+                rec.fragments_seen = sorted(rec.fragments_seen + [fragment_index])
+            self._grid.assign(coords[take], tid)
+            written.append(coords[take])
+            touched.add(tid)
+            matches[i] = tid
+
+        for pid in sorted(touched):
+            self._refit(pid)
+        emptied = {pid for pid in touched if pid in self._records and len(self._records[pid].keys) == 0}
+        for pid in emptied:
+            del self._records[pid]
+
+        alias = self._merge_touching(np.concatenate(written) if written else np.zeros((0, 3), np.int64),
+                                     created)
+
+        def resolve(x: int) -> int:
+            while x in alias:
+                x = alias[x]
+            return x
+
+        gone = emptied | set(alias)
+        touched_now = {resolve(t) for t in touched | set(alias.values())} - gone
+        return MapUpdate(added=sorted(t for t in created - gone),
+                         updated=sorted(t for t in touched_now if t < first_new_id),
+                         removed=sorted(t for t in gone if t < first_new_id),
+                         candidates=[int(c) for c in table.candidates],
+                         matches={orig_index[i]: resolve(t) for i, t in matches.items()
+                                  if resolve(t) not in gone})
+
+    # ------------------------------------------------------------------ support bookkeeping
+    def _add_observations(self, rec: _Record, keys: np.ndarray, pts: np.ndarray) -> None:
+        """Average new points into the voxels the record already has; append the others."""
+        pos = np.searchsorted(rec.keys, keys)
+        pos_c = np.minimum(pos, max(len(rec.keys) - 1, 0))
+        found = (pos < len(rec.keys)) & (rec.keys[pos_c] == keys) if len(rec.keys) else np.zeros(len(keys), bool)
+        if found.any():
+            j = pos_c[found]
+            c = rec.counts[j]
+            rec.points[j] = (rec.points[j] * c[:, None] + pts[found]) / (c + 1.0)[:, None]
+            rec.counts[j] = c + 1.0
+        if (~found).any():
+            k = np.concatenate([rec.keys, keys[~found]])
+            order = np.argsort(k, kind="stable")
+            rec.keys = k[order]
+            rec.points = np.concatenate([rec.points, pts[~found]])[order]
+            rec.counts = np.concatenate([rec.counts, np.ones(int((~found).sum()))])[order]
+        rec.cache = None
+
+    def _remove_voxels(self, rec: _Record, keys: np.ndarray) -> None:
+        keep = ~np.isin(rec.keys, keys)
+        rec.keys, rec.points, rec.counts = rec.keys[keep], rec.points[keep], rec.counts[keep]
+        rec.cache = None
+
+    def _refit(self, pid: int) -> None:
+        """Refit from the plane's support points; drop (and free) support points far from the new plane."""
+        rec = self._records.get(pid)
+        if rec is None or len(rec.keys) < 3:
+            return
+        cfg = self.config
+        n, d = fit_plane(rec.points, rec.counts, rec.normal, cfg.huber_scale_m, cfg.max_support_distance_m)
+        far = np.abs(rec.points @ n + d) > cfg.max_support_distance_m
+        if far.any() and (~far).sum() >= 3:
+            self._grid.assign(unpack(rec.keys[far]), 0)
+            rec.keys, rec.points, rec.counts = rec.keys[~far], rec.points[~far], rec.counts[~far]
+        rec.normal, rec.offset = n, d
+        rec.cache = None
+
+    # ------------------------------------------------------------------ merging
+    def _merge_touching(self, written: np.ndarray, created: set[int]) -> dict[int, int]:
+        """Merge map planes that touch at the voxels written this fragment and are one plane.
+        Returns absorbed id -> survivor id."""
+        cfg = self.config
+        alias: dict[int, int] = {}
+        if len(written) == 0:
+            return alias
+        owners = self._grid.lookup(written).astype(np.int64)
+        around = self._grid.owners_around(written).astype(np.int64)       # (V, 27)
+        a = np.repeat(owners, 27)
+        b = around.ravel()
+        m = (a > 0) & (b > 0) & (a != b)
+        if not m.any():
+            return alias
+        lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
+        big = int(hi.max()) + 1
+        pair, cnt = np.unique(lo * big + hi, return_counts=True)
+        order = np.argsort(-cnt, kind="stable")
+        cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
+        written_keys = pack(written)
+
+        def resolve(x: int) -> int:
+            while x in alias:
+                x = alias[x]
+            return x
+
+        def contact_close(src: _Record, dst: _Record) -> bool:
+            """src's support points at the written voxels that touch dst lie near dst's plane (mean)."""
+            rows = (owners == src.id) & (around == dst.id).any(1)
+            if not rows.any():
+                return True              # src wrote nothing next to dst this fragment
+            keys = written_keys[rows]
+            pos = np.clip(np.searchsorted(src.keys, keys), 0, max(len(src.keys) - 1, 0))
+            found = src.keys[pos] == keys
+            if not found.any():
+                return True
+            pts = src.points[pos[found]]
+            return float(np.mean(np.abs(pts @ dst.normal + dst.offset))) <= cfg.merge_offset_m
+
+        for k in order.tolist():
+            if cnt[k] < cfg.merge_min_contact_voxels:
+                break
+            ia, ib = resolve(int(pair[k] // big)), resolve(int(pair[k] % big))
+            if ia == ib or ia not in self._records or ib not in self._records:
+                continue
+            ra, rb = self._records[ia], self._records[ib]
+            if ra.normal @ rb.normal < cos_merge:
+                continue
+            if not (contact_close(ra, rb) and contact_close(rb, ra)):
+                continue
+            pts = np.concatenate([ra.points, rb.points])
+            wts = np.concatenate([ra.counts, rb.counts])
+            ref = ra.normal if len(ra.keys) >= len(rb.keys) else rb.normal
+            n, d = fit_plane(pts, wts, ref, cfg.huber_scale_m, cfg.max_support_distance_m)
+            rms = float(np.sqrt(np.average((pts @ n + d) ** 2, weights=wts)))
+            if rms > cfg.merge_max_rms_m:
+                continue
+            survivor, absorbed = self._survivor(ra, rb, created)
+            self._absorb(survivor, absorbed)
+            alias[absorbed.id] = survivor.id
+            owners[owners == absorbed.id] = survivor.id
+            around[around == absorbed.id] = survivor.id
+        return alias
+
+    @staticmethod
+    def _survivor(ra: _Record, rb: _Record, created: set[int]) -> tuple[_Record, _Record]:
+        """Planes that existed before this fragment keep their ids; then the larger; then the older."""
+        ka = (ra.id not in created, len(ra.keys), -ra.id)
+        kb = (rb.id not in created, len(rb.keys), -rb.id)
+        return (ra, rb) if ka >= kb else (rb, ra)
+
+    def _absorb(self, survivor: _Record, absorbed: _Record) -> None:
+        k = np.concatenate([survivor.keys, absorbed.keys])
+        order = np.argsort(k, kind="stable")
+        survivor.keys = k[order]
+        survivor.points = np.concatenate([survivor.points, absorbed.points])[order]
+        survivor.counts = np.concatenate([survivor.counts, absorbed.counts])[order]
+        survivor.fragments_seen = sorted(set(survivor.fragments_seen) | set(absorbed.fragments_seen))
+        self._grid.assign(unpack(absorbed.keys), survivor.id)
+        del self._records[absorbed.id]
+        self._refit(survivor.id)
+
+
+def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list[float],
+                 config: TrackConfig) -> list[str]:
+    """floor / ceiling / wall / horizontal / other from orientation, height and area (z up).
+
+    floor: facing up, within 0.15 m of the lowest large (>= label_min_area_m2) up-facing plane;
+    ceiling: facing down, within 0.15 m of the highest large down-facing plane; wall: vertical with at
+    least label_wall_min_area_m2; horizontal: other up- or down-facing planes; other: the rest.
+    """
+    if not normals:
+        return []
+    n = np.stack(normals)
+    d = np.asarray(offsets, float)
+    area = np.asarray(areas_m2, float)
+    cos_h = np.cos(np.radians(config.label_angle_deg))
+    sin_v = np.sin(np.radians(config.label_angle_deg))
+    up, down = n[:, 2] > cos_h, n[:, 2] < -cos_h
+    vertical = np.abs(n[:, 2]) < sin_v
+    height = np.where(np.abs(n[:, 2]) > 1e-6, -d / np.where(np.abs(n[:, 2]) > 1e-6, n[:, 2], 1.0), np.nan)
+    large = area >= config.label_min_area_m2
+    labels = np.full(len(n), "other", dtype=object)
+    labels[up | down] = "horizontal"
+    if (up & large).any():
+        floor_h = np.nanmin(height[up & large])
+        labels[up & (height <= floor_h + 0.15)] = "floor"
+    if (down & large).any():
+        ceil_h = np.nanmax(height[down & large])
+        labels[down & (height >= ceil_h - 0.15)] = "ceiling"
+    labels[vertical & (area >= config.label_wall_min_area_m2)] = "wall"
+    return [str(x) for x in labels]

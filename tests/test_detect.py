@@ -1,0 +1,281 @@
+"""Fragment plane detection on synthetic surface point clouds (4 cm sampling, 5 mm noise, noisy normals)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from planarrecon_blender.core.config import DetectConfig
+from planarrecon_blender.core.detect.planes import FragmentPlane, detect_fragment_planes
+from planarrecon_blender.core.errors import InputError
+
+VOXEL = 0.04
+
+
+# ----------------------------------------------------------------------------- synthetic clouds
+@dataclass
+class Face:
+    """A GT rectangle: origin + a*u + b*v, 0 <= a <= size_u, 0 <= b <= size_v; normal = the observed side."""
+
+    gid: int
+    origin: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    size_u: float
+    size_v: float
+    normal: np.ndarray
+
+    @property
+    def offset(self) -> float:
+        return float(-self.normal @ self.origin)
+
+
+@dataclass
+class Cloud:
+    points: np.ndarray    # (N, 3) float32
+    normals: np.ndarray   # (N, 3) float32
+    weights: np.ndarray   # (N,) float32
+    gt: np.ndarray        # (N,) int64 face id, or -1 (sphere) / -2 (cylinder) / -3 (outlier)
+    faces: list[Face]
+
+
+def tilt_normals(n: np.ndarray, rng: np.random.Generator, lo_deg: float, hi_deg: float) -> np.ndarray:
+    """Rotate each unit normal by a random angle in [lo, hi] degrees about a random tangent axis."""
+    ang = np.radians(rng.uniform(lo_deg, hi_deg, len(n)))
+    r = rng.normal(size=(len(n), 3))
+    t = r - np.einsum("nc,nc->n", r, n)[:, None] * n
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    return n * np.cos(ang)[:, None] + t * np.sin(ang)[:, None]
+
+
+def sample_face(face: Face, rng, spacing=VOXEL, noise_m=0.005, normal_deg=(5.0, 10.0), exclude=None):
+    a = np.arange(spacing / 2, face.size_u, spacing)
+    b = np.arange(spacing / 2, face.size_v, spacing)
+    A, B = (g.ravel() for g in np.meshgrid(a, b, indexing="ij"))
+    A = A + rng.uniform(-0.25, 0.25, A.size) * spacing
+    B = B + rng.uniform(-0.25, 0.25, B.size) * spacing
+    p = face.origin + A[:, None] * face.u + B[:, None] * face.v
+    if exclude is not None:
+        p = p[~exclude(p)]
+    p = p + rng.normal(0, noise_m, len(p))[:, None] * face.normal
+    n = tilt_normals(np.tile(face.normal, (len(p), 1)), rng, *normal_deg)
+    return p, n
+
+
+def box_faces(lo, hi, first_gid: int, inward: bool, skip_bottom: bool) -> list[Face]:
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    ex = hi - lo
+    X, Y, Z = np.eye(3)
+    s = -1.0 if inward else 1.0
+    spec = [("bottom", lo, X, Y, ex[0], ex[1], -Z), ("top", lo + ex[2] * Z, X, Y, ex[0], ex[1], Z),
+            ("front", lo, X, Z, ex[0], ex[2], -Y), ("back", lo + ex[1] * Y, X, Z, ex[0], ex[2], Y),
+            ("left", lo, Y, Z, ex[1], ex[2], -X), ("right", lo + ex[0] * X, Y, Z, ex[1], ex[2], X)]
+    faces = []
+    for name, o, u, v, su, sv, n in spec:
+        if skip_bottom and name == "bottom":
+            continue
+        faces.append(Face(first_gid + len(faces), o, u, v, su, sv, s * n))
+    return faces
+
+
+def room_cloud(seed: int = 0, size=(4.0, 3.0, 2.5), clutter: bool = True, tables: bool = True,
+               noise_m: float = 0.005, normal_deg=(5.0, 10.0), outlier_fraction: float = 0.0) -> Cloud:
+    """A box room (inward normals), two tables of equal height (tops coplanar, 0.3 m apart), a sphere and
+    a floor-to-ceiling cylinder. Every surface sampled at 4 cm with Gaussian noise along the normal."""
+    rng = np.random.default_rng(seed)
+    W, D, H = size
+    faces = box_faces([0, 0, 0], [W, D, H], 0, inward=True, skip_bottom=False)
+    footprints = []
+    if tables:
+        for x0 in (0.8, 0.8 + 0.8 + 0.3):
+            lo, hi = np.array([x0, 1.6, 0.0]), np.array([x0 + 0.8, 2.2, 0.75])
+            faces += box_faces(lo, hi, len(faces), inward=False, skip_bottom=True)
+            footprints.append((lo, hi))
+
+    def under_tables(p):
+        m = np.zeros(len(p), bool)
+        for lo, hi in footprints:
+            m |= (p[:, 0] > lo[0]) & (p[:, 0] < hi[0]) & (p[:, 1] > lo[1]) & (p[:, 1] < hi[1]) & (p[:, 2] < 0.01)
+        return m
+
+    pts, nrm, gt = [], [], []
+    for f in faces:
+        p, n = sample_face(f, rng, noise_m=noise_m, normal_deg=normal_deg,
+                           exclude=under_tables if f.gid == 0 else None)
+        pts.append(p), nrm.append(n), gt.append(np.full(len(p), f.gid))
+    if clutter:
+        # sphere of radius 0.3 m resting on the floor
+        c, r = np.array([0.7, 0.7, 0.3]), 0.3
+        k = int(4 * np.pi * r * r / VOXEL ** 2)
+        d = rng.normal(size=(k, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts.append(c + d * (r + rng.normal(0, noise_m, (k, 1)))), nrm.append(tilt_normals(d, rng, *normal_deg))
+        gt.append(np.full(k, -1))
+        # floor-to-ceiling column of radius 0.2 m
+        cx, cy, rc = 3.3, 0.7, 0.2
+        k = int(2 * np.pi * rc * H / VOXEL ** 2)
+        t = rng.uniform(0, 2 * np.pi, k)
+        z = rng.uniform(0, H, k)
+        radial = np.stack([np.cos(t), np.sin(t), np.zeros(k)], 1)
+        p = np.array([cx, cy, 0.0]) + radial * (rc + rng.normal(0, noise_m, (k, 1)))
+        p[:, 2] = z
+        pts.append(p), nrm.append(tilt_normals(radial, rng, *normal_deg)), gt.append(np.full(k, -2))
+    if outlier_fraction > 0:
+        k = int(outlier_fraction * sum(len(p) for p in pts))
+        pts.append(rng.uniform([0, 0, 0], [W, D, H], (k, 3)))
+        nrm.append(tilt_normals(np.tile([0.0, 0.0, 1.0], (k, 1)), rng, 0, 90)), gt.append(np.full(k, -3))
+    P = np.concatenate(pts).astype(np.float32)
+    N = np.concatenate(nrm).astype(np.float32)
+    return Cloud(P, N, np.ones(len(P), np.float32), np.concatenate(gt).astype(np.int64), faces)
+
+
+# ----------------------------------------------------------------------------- scoring
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
+def score(cloud: Cloud, planes: list[FragmentPlane]):
+    """Per detected plane: its GT ids (by exact point lookup). Returns (majority gt per plane,
+    purity per plane, {face gid: [plane indices whose majority it is]}, coverage per face)."""
+    tree = cKDTree(cloud.points)
+    majority, purity, by_face = [], [], {f.gid: [] for f in cloud.faces}
+    covered = np.zeros(len(cloud.points), bool)
+    for k, pl in enumerate(planes):
+        d, i = tree.query(pl.points)
+        assert d.max() < 1e-6, "output points must be input points"
+        ids, cnt = np.unique(cloud.gt[i], return_counts=True)
+        g = int(ids[np.argmax(cnt)])
+        majority.append(g)
+        purity.append(cnt.max() / cnt.sum())
+        if g >= 0:
+            by_face[g].append(k)
+        covered[i] = True
+    coverage = {f.gid: covered[cloud.gt == f.gid].mean() for f in cloud.faces}
+    return majority, purity, by_face, coverage, covered
+
+
+# ----------------------------------------------------------------------------- tests
+@pytest.fixture(scope="module")
+def room():
+    cloud = room_cloud(seed=3)
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    return cloud, planes
+
+
+def test_every_face_is_one_accurate_plane(room):
+    cloud, planes = room
+    majority, purity, by_face, coverage, _ = score(cloud, planes)
+    for f in cloud.faces:
+        assert len(by_face[f.gid]) == 1, f"face {f.gid} -> planes {by_face[f.gid]}"
+        pl = planes[by_face[f.gid][0]]
+        assert angle_deg(pl.normal, f.normal) < 3.0, (f.gid, pl.normal, f.normal)
+        assert abs(pl.offset - f.offset) < 0.02, (f.gid, pl.offset, f.offset)
+        assert coverage[f.gid] > 0.85, (f.gid, coverage[f.gid])
+    assert min(purity) > 0.95
+    assert len(planes) == len(cloud.faces)
+
+
+def test_curved_clutter_is_rejected(room):
+    cloud, planes = room
+    majority, _, _, _, covered = score(cloud, planes)
+    assert all(g >= 0 for g in majority), majority
+    for g in (-1, -2):  # sphere, cylinder: (almost) none of their points in any plane
+        assert covered[cloud.gt == g].mean() < 0.05, (g, covered[cloud.gt == g].mean())
+
+
+def test_coplanar_table_tops_stay_separate(room):
+    cloud, planes = room
+    _, _, by_face, _, _ = score(cloud, planes)
+    tops = [f for f in cloud.faces if f.gid > 5 and f.normal[2] > 0.9]
+    assert len(tops) == 2 and abs(tops[0].offset - tops[1].offset) < 1e-9
+    a, b = by_face[tops[0].gid], by_face[tops[1].gid]
+    assert len(a) == 1 and len(b) == 1 and a[0] != b[0]
+
+
+def test_points_belong_to_at_most_one_plane(room):
+    cloud, planes = room
+    allp = np.concatenate([p.points for p in planes])
+    assert len(np.unique(allp, axis=0)) == len(allp)
+    for p in planes:
+        assert p.points.dtype == np.float32 and p.points.shape[1] == 3
+        assert abs(np.linalg.norm(p.normal) - 1) < 1e-9 and p.normal.dtype == np.float64
+        assert p.support >= DetectConfig().min_voxels
+        assert np.abs(p.points @ p.normal + p.offset).max() < DetectConfig().distance_threshold_m
+        # normals face the observed side: for the room faces, towards the room's interior
+    assert [p.support for p in planes] == sorted((p.support for p in planes), reverse=True)
+
+
+def test_curved_clutter_is_rejected_when_it_breaks_into_strips():
+    """At 1 cm noise the column falls apart into narrow near-planar strips; their normals still turn
+    across them, so the curvature test must reject them (without it, about ten strips survive)."""
+    cloud = room_cloud(seed=0, size=(3.0, 2.5, 2.4), tables=False, noise_m=0.01, normal_deg=(5.0, 15.0))
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, _, by_face, _, covered = score(cloud, planes)
+    assert all(g >= 0 for g in majority), majority
+    assert covered[cloud.gt == -2].mean() < 0.05 and covered[cloud.gt == -1].mean() < 0.05
+    assert all(len(by_face[f.gid]) == 1 for f in cloud.faces)
+
+
+@pytest.mark.parametrize("crease_deg", [8.0, 20.0])
+def test_shallow_crease_gives_two_planes(crease_deg):
+    """Two 2 m x 2 m planes meeting at a shallow angle: region growing leaks across the crease; the
+    split step must recover both planes."""
+    rng = np.random.default_rng(1)
+    a = np.radians(crease_deg)
+    f0 = Face(0, np.zeros(3), np.eye(3)[0], np.eye(3)[1], 2.0, 2.0, np.eye(3)[2])
+    f1 = Face(1, np.array([2.0, 0.0, 0.0]), np.array([np.cos(a), 0.0, np.sin(a)]), np.eye(3)[1], 2.0, 2.0,
+              np.array([-np.sin(a), 0.0, np.cos(a)]))
+    parts = [sample_face(f, rng) for f in (f0, f1)]
+    cloud = Cloud(np.concatenate([p for p, _ in parts]).astype(np.float32),
+                  np.concatenate([n for _, n in parts]).astype(np.float32),
+                  np.ones(sum(len(p) for p, _ in parts), np.float32),
+                  np.concatenate([np.full(len(p), k) for k, (p, _) in enumerate(parts)]), [f0, f1])
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, purity, by_face, coverage, _ = score(cloud, planes)
+    assert len(planes) == 2 and sorted(majority) == [0, 1]
+    for f in (f0, f1):
+        pl = planes[by_face[f.gid][0]]
+        assert angle_deg(pl.normal, f.normal) < 1.0 and coverage[f.gid] > 0.9
+    assert min(purity) > 0.95
+
+
+def test_outliers_and_normal_orientation():
+    cloud = room_cloud(seed=5, size=(3.0, 2.5, 2.4), tables=False, outlier_fraction=0.05,
+                       noise_m=0.008)
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, purity, by_face, coverage, covered = score(cloud, planes)
+    for f in cloud.faces:
+        assert len(by_face[f.gid]) == 1
+        pl = planes[by_face[f.gid][0]]
+        assert pl.normal @ f.normal > np.cos(np.radians(3.0))   # same side, not flipped
+        assert abs(pl.offset - f.offset) < 0.02
+    assert covered[cloud.gt == -3].mean() < 0.2  # only outliers lying within the walls' band join them
+
+
+def test_empty_and_tiny_inputs():
+    cfg = DetectConfig()
+    z = np.zeros((0, 3), np.float32)
+    assert detect_fragment_planes(z, z, np.zeros(0, np.float32), VOXEL, cfg) == []
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 1, (20, 3)).astype(np.float32)
+    assert detect_fragment_planes(p, p, np.ones(20, np.float32), VOXEL, cfg) == []
+    # non-finite points are ignored, not fatal
+    f = Face(0, np.zeros(3), np.eye(3)[0], np.eye(3)[1], 1.0, 1.0, np.eye(3)[2])
+    pp, nn = sample_face(f, rng)
+    pp[::50] = np.nan
+    planes = detect_fragment_planes(pp.astype(np.float32), nn.astype(np.float32),
+                                    np.ones(len(pp), np.float32), VOXEL, cfg)
+    assert len(planes) == 1 and np.isfinite(planes[0].points).all()
+
+
+def test_bad_shapes_raise_input_error():
+    cfg = DetectConfig()
+    with pytest.raises(InputError):
+        detect_fragment_planes(np.zeros((5, 2), np.float32), np.zeros((5, 2), np.float32),
+                               np.ones(5, np.float32), VOXEL, cfg)
+    with pytest.raises(InputError):
+        detect_fragment_planes(np.zeros((5, 3), np.float32), np.zeros((5, 3), np.float32),
+                               np.ones(4, np.float32), VOXEL, cfg)

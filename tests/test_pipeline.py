@@ -1,0 +1,486 @@
+"""The Reconstructor loop, its edge cases, the outputs and the reconstruct command.
+
+The loop mechanics are tested with a tiny axis-aligned detector and map defined here (so they do
+not depend on the real detector's tuning); the end-to-end tests use the real core.detect and
+core.track modules and are skipped while those are not available.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planarrecon_blender.core.config import ReconConfig
+from planarrecon_blender.core.errors import InputError, PlanarReconError
+from planarrecon_blender.core.io.export import label_planes, write_outputs
+from planarrecon_blender.core.pipeline import FragmentUpdate, Reconstructor, ReconstructionResult
+from planarrecon_blender.core.planes import Plane
+from tests.scenes import MemorySequence, look_at, orbit_poses, room_scene
+
+HAVE_DETECT = importlib.util.find_spec("planarrecon_blender.core.detect.planes") is not None
+HAVE_TRACK = importlib.util.find_spec("planarrecon_blender.core.track.plane_map") is not None
+needs_real = pytest.mark.skipif(not (HAVE_DETECT and HAVE_TRACK), reason="core.detect / core.track not available yet")
+
+ROOM = (4.0, 3.0, 2.5)
+
+
+# ----------------------------------------------------------------------------- a tiny stand-in detector and map
+
+def axis_detector(points, normals, weights, voxel_size_m, config):
+    """Group points whose normal is within 15 deg of a world axis direction, by 5 cm offset bins."""
+    axes = np.vstack([np.eye(3), -np.eye(3)])
+    cos = normals @ axes.T
+    best = cos.argmax(axis=1)
+    ok = cos.max(axis=1) > np.cos(np.radians(15))
+    planes = []
+    for a in range(6):
+        sel = ok & (best == a)
+        if sel.sum() < 30:
+            continue
+        d = -(points[sel] @ axes[a])
+        bins = np.round(d / 0.05).astype(int)
+        for b in np.unique(bins):
+            m = bins == b
+            if m.sum() >= 30:
+                planes.append({"normal": axes[a], "offset": float(np.median(d[m])), "points": points[sel][m]})
+    return planes
+
+
+class DictMap:
+    """Matches fragment planes to map planes by normal and offset; adds the rest."""
+
+    def __init__(self):
+        self._planes: list[Plane] = []
+        self.calls: list[int] = []
+
+    def integrate(self, fragment_planes, fragment_index):
+        self.calls.append(fragment_index)
+        added, updated = [], []
+        for fp in fragment_planes:
+            match = next((p for p in self._planes if p.normal @ fp["normal"] > 0.99
+                          and abs(p.offset - fp["offset"]) < 0.05), None)
+            if match is None:
+                match = Plane(id=len(self._planes) + 1, normal=np.asarray(fp["normal"], float),
+                              offset=fp["offset"], points=np.zeros((0, 3), np.float32))
+                self._planes.append(match)
+                added.append(match.id)
+            else:
+                updated.append(match.id)
+            match.points = np.vstack([match.points, fp["points"]])
+            match.support = float(len(match.points))
+            match.fragments_seen = match.fragments_seen + [fragment_index]
+        return {"added": added, "updated": updated, "removed": []}
+
+    def planes(self):
+        for p, label in zip(self._planes, label_planes(self._planes)):
+            p.label = label
+        return list(self._planes)
+
+
+def stand_in(config=None, detector=axis_detector):
+    return Reconstructor(config or ReconConfig(geometry="depth"), detector=detector, plane_map=DictMap())
+
+
+def room_sequence(n=30, w=160, h=120, with_depth=True, poses=None, seed=0):
+    return MemorySequence(room_scene(seed=seed, size=ROOM), orbit_poses(n) if poses is None else poses, w, h,
+                          with_depth=with_depth)
+
+
+ROOM_PLANES = {  # inward normals and offsets (n.x + d = 0) of the room's six faces
+    "floor": ((0, 0, 1), 0.0), "ceiling": ((0, 0, -1), ROOM[2]),
+    "x0": ((1, 0, 0), 0.0), "x1": ((-1, 0, 0), ROOM[0]), "y0": ((0, 1, 0), 0.0), "y1": ((0, -1, 0), ROOM[1]),
+}
+
+
+def find_plane(planes, normal, offset, angle_deg=5.0, offset_m=0.03):
+    n = np.asarray(normal, float)
+    for p in planes:
+        if p.normal @ n > np.cos(np.radians(angle_deg)) and abs(p.offset - offset) < offset_m:
+            return p
+    return None
+
+
+# ----------------------------------------------------------------------------- loop mechanics
+
+def test_one_update_per_fragment_with_growing_progress():
+    seq = room_sequence(30)
+    rec = stand_in()
+    updates = list(rec.run(seq))
+    res = rec.result
+    nk = len(res.keyframe_indices)
+    assert nk >= 10  # orbit of 30 frames: more than one fragment
+    assert len(updates) == -(-nk // 9)
+    assert [u.fragment_index for u in updates] == list(range(len(updates)))
+    assert sum((u.keyframe_indices for u in updates), []) == res.keyframe_indices
+    assert all(len(u.keyframe_indices) == 9 for u in updates[:-1]) and 1 <= len(updates[-1].keyframe_indices) <= 9
+    done = [u.frames_done for u in updates]
+    assert done == sorted(done) and all(u.frames_total == 30 for u in updates)
+    assert res.complete and not res.cancelled and res.timings["frames_read"] == 30
+    for u in updates:
+        assert isinstance(u, FragmentUpdate)
+        assert set(u.timings_ms) >= {"geometry", "detect", "track", "total"}
+        assert u.n_surface_points > 100
+    # the snapshot after each fragment holds the map at that time; ids added are in it
+    assert len(updates[0].planes) == len(updates[0].added) > 0
+    for u in updates:
+        assert set(u.added) | set(u.updated) <= {p.id for p in u.planes}
+    assert isinstance(res, ReconstructionResult)
+    assert res.timings["keyframes"] == nk and res.timings["fragments"] == len(updates)
+    assert res.timings["per_keyframe_ms"]["geometry"] > 0
+
+
+def test_stand_in_map_finds_the_room_faces():
+    # checks the geometry the loop hands to detection: the room's faces at the right place
+    rec = stand_in()
+    list(rec.run(room_sequence(30)))
+    planes = rec.result.planes
+    for name, (n, d) in ROOM_PLANES.items():
+        if name == "ceiling":
+            continue  # the orbit cameras look slightly down: the ceiling is barely seen
+        assert find_plane(planes, n, d) is not None, name
+    labels = {p.label for p in planes}
+    assert {"floor", "wall"} <= labels
+
+
+def test_cancel_keeps_the_planes_built_so_far():
+    seq = room_sequence(30)
+    rec = stand_in()
+    state = {"fragments": 0}
+    got = []
+    for u in rec.run(seq, cancel=lambda: state["fragments"] >= 1):
+        got.append(u)
+        state["fragments"] += 1
+    res = rec.result
+    assert len(got) == 1 and res.cancelled and not res.complete
+    assert len(res.planes) == len(got[0].planes) > 0
+    assert res.keyframe_indices == got[0].keyframe_indices
+    assert res.timings["frames_read"] < 30
+
+
+def test_cancel_before_the_first_fragment_gives_an_empty_result():
+    rec = stand_in()
+    assert list(rec.run(room_sequence(30), cancel=lambda: True)) == []
+    assert rec.result.cancelled and rec.result.planes == [] and rec.result.keyframe_indices == []
+
+
+def test_backend_choice_and_errors():
+    seq_rgb = room_sequence(5, with_depth=False)
+    with pytest.raises(InputError, match="needs depth"):
+        list(stand_in(ReconConfig(geometry="depth")).run(seq_rgb))
+    with pytest.raises(PlanarReconError, match="not available yet"):
+        list(stand_in(ReconConfig(geometry="neural")).run(room_sequence(5)))
+    with pytest.raises(PlanarReconError, match="unknown geometry"):
+        list(stand_in(ReconConfig(geometry="lidar")).run(room_sequence(5)))
+    rec = stand_in(ReconConfig(geometry="auto"))
+    list(rec.run(room_sequence(3)))
+    assert rec.backend == "depth"
+
+
+def test_auto_without_depth_runs_mvs():
+    if importlib.util.find_spec("planarrecon_blender.core.geometry.mvs") is None:
+        pytest.skip("core.geometry.mvs not available yet")
+    # a short RGB-only sequence: the mvs backend runs, yields one fragment, and does not crash
+    poses = orbit_poses(60, radius=0.3)[:6]
+    rec = stand_in(ReconConfig(geometry="auto"))
+    ups = list(rec.run(MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)))
+    assert rec.backend == "mvs" and len(ups) == 1
+
+
+class HoleySequence(MemorySequence):
+    """Depth is all invalid on the frames listed in ``blank``."""
+
+    def __init__(self, *a, blank=(), **k):
+        super().__init__(*a, **k)
+        self.blank = set(blank)
+
+    def frame(self, i):
+        f = super().frame(i)
+        if i in self.blank:
+            f.depth_m = np.zeros_like(f.depth_m)
+        return f
+
+
+def test_fragment_without_valid_depth_warns_and_continues():
+    poses = orbit_poses(30)
+    seq0 = room_sequence(30)
+    rec0 = stand_in()
+    ups0 = list(rec0.run(seq0))
+    first = ups0[0].keyframe_indices
+    seq = HoleySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, blank=first)
+    rec = stand_in()
+    ups = list(rec.run(seq))
+    assert len(ups) == len(ups0)
+    assert ups[0].planes == [] and ups[0].n_surface_points == 0
+    assert any("no valid depth" in m for m in ups[0].messages)
+    assert len(ups[-1].planes) > 0
+    assert any("no valid depth" in w for w in rec.result.warnings)
+    assert rec.plane_map.calls[0] == 1  # fragment 0 was not handed to tracking
+
+
+def test_fragment_without_planes_warns():
+    rec = stand_in(detector=lambda *a: [])
+    ups = list(rec.run(room_sequence(12)))
+    assert all(u.planes == [] for u in ups)
+    assert any("no planes detected" in m for m in ups[0].messages)
+    assert rec.result.planes == [] and rec.result.complete
+
+
+def test_sequence_shorter_than_one_fragment():
+    rec = stand_in()
+    ups = list(rec.run(room_sequence(30, poses=orbit_poses(30)[:5])))
+    assert len(ups) == 1 and 1 < len(ups[0].keyframe_indices) < 9
+    assert any("fewer than one fragment" in w for w in rec.result.warnings)
+    assert len(rec.result.planes) > 0
+
+
+def test_camera_that_never_moves_gives_one_keyframe_still_processed():
+    pose = look_at(np.array([2.0, 1.5, 1.4]), np.array([4.0, 1.5, 0.8]))
+    rec = stand_in()
+    ups = list(rec.run(room_sequence(poses=np.stack([pose] * 20))))
+    assert len(ups) == 1 and ups[0].keyframe_indices == [0]
+    assert rec.result.keyframe_indices == [0]
+    assert any("never moved" in w for w in rec.result.warnings)
+    assert find_plane(rec.result.planes, (-1, 0, 0), ROOM[0]) is not None  # the wall it looks at
+
+
+def test_max_frames_limits_the_read():
+    rec = stand_in(ReconConfig(geometry="depth", max_frames=7))
+    ups = list(rec.run(room_sequence(30)))
+    assert ups[-1].frames_total == 7 and rec.result.timings["frames_read"] == 7
+    assert max(rec.result.keyframe_indices) < 7
+
+
+# ----------------------------------------------------------------------------- labels and outputs
+
+def _plane(pid, n, d, pts):
+    n = np.asarray(n, float)
+    return Plane(id=pid, normal=n, offset=d, points=np.asarray(pts, np.float32), support=len(pts))
+
+
+def _grid(origin, u, v, su, sv, step=0.1):
+    a, b = np.meshgrid(np.arange(0, su + 1e-9, step), np.arange(0, sv + 1e-9, step))
+    return np.asarray(origin) + a.reshape(-1, 1) * np.asarray(u) + b.reshape(-1, 1) * np.asarray(v)
+
+
+def test_label_planes():
+    X, Y, Z = np.eye(3)
+    planes = [
+        _plane(1, Z, 0.0, _grid([0, 0, 0], X, Y, 4, 3)),            # floor
+        _plane(2, -Z, 2.5, _grid([0, 0, 2.5], X, Y, 4, 3)),         # ceiling
+        _plane(3, X, 0.0, _grid([0, 0, 0], Y, Z, 3, 2.5)),          # wall
+        _plane(4, Z, -0.75, _grid([2, 2, 0.75], X, Y, 1, 0.6)),     # table top
+        _plane(5, -Y, 2.0, _grid([2, 2, 0], X, Z, 0.5, 0.5)),       # small vertical face
+        _plane(6, (0.7071, 0, 0.7071), 0.0, _grid([0, 0, 0], Y, (-0.7071, 0, 0.7071), 1, 1)),  # slanted
+    ]
+    assert label_planes(planes) == ["floor", "ceiling", "wall", "horizontal", "other", "other"]
+    assert label_planes([]) == []
+
+
+def _read_ply(path):
+    data = Path(path).read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    lines = head.decode().splitlines()
+    assert lines[1] == "format binary_little_endian 1.0"
+    elements, cur = [], None
+    tmap = {"float": "<f4", "uint": "<u4", "int": "<i4", "uchar": "u1"}
+    for ln in lines:
+        t = ln.split()
+        if t[0] == "element":
+            cur = [t[1], int(t[2]), []]
+            elements.append(cur)
+        elif t[0] == "property":
+            if t[1] == "list":
+                cur[2].append(("n", "u1"))
+                cur[2].append((t[4], "<i4", (3,)))
+            else:
+                cur[2].append((t[2], tmap[t[1]]))
+    out, off = {}, 0
+    for name, count, fields in elements:
+        dt = np.dtype(fields)
+        out[name] = np.frombuffer(body, dt, count, off)
+        off += dt.itemsize * count
+    assert off == len(body)
+    return out
+
+
+def test_write_outputs(tmp_path):
+    rec = stand_in()
+    list(rec.run(room_sequence(20)))
+    res = rec.result
+    paths = write_outputs(res, tmp_path)
+    assert set(paths) == {"planes.json", "planes.ply", "planes_mesh.ply"}
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary files left
+    js = json.loads((tmp_path / "planes.json").read_text())
+    assert len(js["planes"]) == len(res.planes) > 0
+    assert np.allclose(js["world_from_input"], np.eye(4))
+    assert js["timings"]["keyframes"] == len(res.keyframe_indices)
+    assert js["config"]["voxel_size_m"] == 0.04
+    by_id = {p.id: p for p in res.planes}
+    for jp in js["planes"]:
+        p = by_id[jp["id"]]
+        n, d = np.array(jp["normal"]), jp["offset"]
+        assert abs(np.linalg.norm(n) - 1) < 1e-9
+        poly = np.array(jp["boundary"])
+        assert len(poly) >= 3 and np.abs(poly @ n + d).max() < 1e-6
+        assert jp["area"] > 0 and jp["label"] == p.label and jp["fragments_seen"] == p.fragments_seen
+        assert len(jp["centroid"]) == 3 and jp["support"] == p.support
+    pts = _read_ply(tmp_path / "planes.ply")["vertex"]
+    assert pts["plane_id"].dtype == np.dtype("<u4")
+    assert len(pts) == sum(len(p.points) for p in res.planes)
+    for pid in np.unique(pts["plane_id"]):
+        p = by_id[int(pid)]
+        xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)[pts["plane_id"] == pid].astype(float)
+        assert np.abs(xyz @ p.normal + p.offset).max() < 1e-4  # projected onto the plane
+    mesh = _read_ply(tmp_path / "planes_mesh.ply")
+    assert set(np.unique(mesh["face"]["plane_id"])) <= set(by_id)
+    assert len(mesh["face"]) > 0 and (mesh["face"]["vertex_indices"] < len(mesh["vertex"])).all()
+
+
+def test_write_outputs_of_an_empty_result(tmp_path):
+    rec = stand_in()
+    list(rec.run(room_sequence(30), cancel=lambda: True))
+    write_outputs(rec.result, tmp_path)
+    assert json.loads((tmp_path / "planes.json").read_text())["planes"] == []
+    assert len(_read_ply(tmp_path / "planes.ply")["vertex"]) == 0
+    assert len(_read_ply(tmp_path / "planes_mesh.ply")["face"]) == 0
+
+
+# ----------------------------------------------------------------------------- end to end with the real modules
+
+@needs_real
+def test_room_planes_with_the_real_detector_and_map():
+    rec = Reconstructor(ReconConfig(geometry="depth"))
+    ups = list(rec.run(room_sequence(30)))
+    assert len(ups) == -(-len(rec.result.keyframe_indices) // 9)
+    planes = rec.result.planes
+    for name, (n, d) in ROOM_PLANES.items():
+        if name == "ceiling":
+            continue
+        assert find_plane(planes, n, d) is not None, name
+    assert [p.label for p in planes].count("wall") >= 4
+
+
+@needs_real
+def test_reconstruct_command_writes_outputs(tmp_path, capsys):
+    from planarrecon_blender.core.cli import main
+    from planarrecon_blender.core.io.scannet import write_scannet_frame, write_scannet_intrinsics
+
+    seq = room_sequence(20)
+    scene = tmp_path / "scene"
+    for i in range(len(seq)):
+        f = seq.frame(i)
+        write_scannet_frame(scene, i, f.color, f.depth_m, f.pose, color_format="png")
+    write_scannet_intrinsics(scene, seq.K)
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(scene), "--out", str(out), "--quiet", "--geometry", "depth"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "planes" in text and "keyframes" in text and "per keyframe" in text
+    js = json.loads((out / "planes.json").read_text())
+    assert len(js["planes"]) >= 4 and js["geometry_backend"] == "depth"
+    assert (out / "planes.ply").exists() and (out / "planes_mesh.ply").exists()
+
+
+# ----------------------------------------------------------------------------- the command with stand-ins
+
+class InterruptingSequence(MemorySequence):
+    """Raises KeyboardInterrupt (as Ctrl-C would) when frame ``stop_at`` is loaded."""
+
+    stop_at = 10 ** 9
+
+    def frame(self, i):
+        if i >= self.stop_at:
+            raise KeyboardInterrupt
+        return super().frame(i)
+
+
+@pytest.fixture
+def stand_in_command(monkeypatch):
+    """The reconstruct command with the stand-in detector and map, reading a given in-memory sequence."""
+    from planarrecon_blender.core import pipeline
+    from planarrecon_blender.core.io import open as open_module
+
+    monkeypatch.setattr(pipeline, "_default_detector", lambda: axis_detector)
+    monkeypatch.setattr(pipeline, "_default_plane_map", lambda voxel_size_m, track_config: DictMap())
+    holder = {}
+    monkeypatch.setattr(open_module, "open_sequence", lambda path, **kw: holder["seq"])
+    return holder
+
+
+def test_reconstruct_command_summary_and_max_frames(tmp_path, capsys, stand_in_command):
+    from planarrecon_blender.core.cli import main
+
+    stand_in_command["seq"] = room_sequence(30)
+    rc = main(["reconstruct", "mem", "--out", str(tmp_path), "--quiet", "--max-frames", "20", "--voxel-size", "0.05",
+               "--save-surface"])
+    assert rc == 0
+    surf = np.load(tmp_path / "surface.npz")
+    assert surf["points"].shape == surf["normals"].shape and len(surf["points"]) > 1000
+    assert surf["weights"].shape == surf["fragment"].shape == (len(surf["points"]),)
+    text = capsys.readouterr().out
+    assert "planes (" in text and "from 20/20 frames (complete)" in text and "per keyframe" in text
+    js = json.loads((tmp_path / "planes.json").read_text())
+    assert js["config"]["voxel_size_m"] == 0.05 and js["config"]["max_frames"] == 20
+    assert max(js["keyframe_indices"]) < 20 and len(js["planes"]) > 0
+
+
+def test_reconstruct_command_ctrl_c_writes_the_planes_so_far(tmp_path, capsys, stand_in_command):
+    from planarrecon_blender.core.cli import main
+
+    seq = InterruptingSequence(room_scene(seed=0, size=ROOM), orbit_poses(30), 160, 120)
+    seq.stop_at = 22  # every frame of this orbit is a keyframe: two fragments done, a third begun
+    stand_in_command["seq"] = seq
+    rc = main(["reconstruct", "mem", "--out", str(tmp_path), "--quiet"])
+    assert rc == 130
+    captured = capsys.readouterr()
+    assert "interrupted" in captured.err
+    js = json.loads((tmp_path / "planes.json").read_text())
+    assert len(js["planes"]) > 0
+    assert js["keyframe_indices"] == list(range(18))  # the unfinished fragment is not reported
+    assert js["cancelled"] is False and js["timings"]["frames_read"] < 30
+
+
+def test_cuda_request_without_cuda_is_a_clear_error():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(PlanarReconError, match="CUDA"):
+        list(stand_in(ReconConfig(geometry="depth", device="cuda")).run(room_sequence(3)))
+
+
+def test_stopping_the_iteration_keeps_the_fragments_yielded():
+    rec = stand_in()
+    gen = rec.run(room_sequence(30))
+    first = next(gen)
+    gen.close()  # the caller stops listening after one update
+    res = rec.result
+    assert res.keyframe_indices == first.keyframe_indices and not res.complete
+    assert len(res.planes) == len(first.planes)
+
+
+def test_fallback_polygons_when_core_mesh_is_missing(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "planarrecon_blender.core.mesh.build", None)  # import -> ImportError
+    X, Y, Z = np.eye(3)
+    planes = [_plane(1, Z, 0.0, _grid([0, 0, 0], X, Y, 2, 1)), _plane(2, -X, 2.0, _grid([2, 0, 0], Y, Z, 1, 1)),
+              _plane(3, Z, -1.0, np.array([[0, 0, 1.0], [1, 0, 1.0]]))]  # two points: no polygon
+    from planarrecon_blender.core.io.export import build_meshes
+
+    meshes, source = build_meshes(planes)
+    assert source == "fallback-convex-hull" and [m.plane_id for m in meshes] == [1, 2]
+    assert meshes[0].area == pytest.approx(2.0) and meshes[1].area == pytest.approx(1.0)
+    for m, p in zip(meshes, planes):
+        tri = m.vertices[m.faces]
+        face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        assert (face_n @ p.normal > 0).all()  # counter-clockwise seen from the normal side
+    res = ReconstructionResult(planes=planes, keyframe_indices=[0], world_from_input=np.eye(4),
+                               config=ReconConfig(), timings={})
+    write_outputs(res, tmp_path)
+    js = json.loads((tmp_path / "planes.json").read_text())
+    assert js["polygon_source"] == "fallback-convex-hull"
+    assert [len(p["boundary"]) for p in js["planes"]] == [4, 4, 0]
+    assert set(_read_ply(tmp_path / "planes_mesh.ply")["face"]["plane_id"]) == {1, 2}
