@@ -76,3 +76,40 @@ def open_sequence(path: str | Path, **kwargs: Any) -> FrameSequence:
             found = f"; found {', '.join(entries[:10]) + (' ...' if len(entries) > 10 else '') if entries else 'an empty folder'}"
         raise InputError(f"not a recognised posed-sequence input: looked for {looked_for}{found}", path)
     return layout.opener(path, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# capture formats (core/io/transforms_json.py, colmap.py, stray.py, record3d.py, polycam.py,
+# scanner3d_app.py, ios_logger.py): each converts to the engine's conventions
+
+
+def _register_capture_formats() -> None:
+    from .colmap import is_colmap_folder, open_colmap_sequence
+    from .ios_logger import is_ios_logger_folder, open_ios_logger_sequence
+    from .polycam import is_polycam_folder, open_polycam_sequence
+    from .record3d import is_record3d_input, open_record3d_sequence
+    from .scanner3d_app import is_scanner3d_folder, open_scanner3d_sequence
+    from .stray import is_stray_folder, open_stray_sequence
+    from .transforms_json import is_transforms_input, open_transforms_sequence
+
+    for layout in (
+        Layout("transforms.json", "a nerfstudio / instant-ngp transforms.json (the file or its folder)",
+               is_transforms_input, open_transforms_sequence),
+        Layout("colmap", "a COLMAP sparse model (cameras, images, points3D .bin/.txt; here or in sparse/0, text/)",
+               is_colmap_folder, open_colmap_sequence),
+        Layout("stray", "a Stray Scanner folder (rgb.mp4, odometry.csv, camera_matrix.csv)",
+               is_stray_folder, open_stray_sequence),
+        Layout("record3d", "a Record3D capture (.r3d file, its unzipped folder, or an EXR + JPG export)",
+               is_record3d_input, open_record3d_sequence),
+        Layout("polycam", "a Polycam raw-data export (keyframes/images, keyframes/cameras)",
+               is_polycam_folder, open_polycam_sequence),
+        Layout("3d_scanner_app", "a 3D Scanner App export (frame_XXXXX.jpg + frame_XXXXX.json)",
+               is_scanner3d_folder, open_scanner3d_sequence),
+        Layout("ios_logger", "an ios_logger capture (Frames.m4v, Frames.txt, ARposes.txt)",
+               is_ios_logger_folder, open_ios_logger_sequence),
+    ):
+        if all(existing.name != layout.name for existing in LAYOUTS):
+            register_layout(layout)
+
+
+_register_capture_formats()

@@ -1,0 +1,119 @@
+"""Planes -> low-poly polygon meshes: outline, simplification, snapping, triangulation, UVs."""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from ..config import MeshConfig
+from ..planes import Plane, PlaneMesh
+from .basis import plane_basis
+from .outline import RasterOutline, support_outline
+from .polygon import offset_ring, oriented, polygon_is_valid, signed_area
+from .simplify import simplify_ring
+from .snap import PlanePolygon, snap_polygons
+from .triangulate import triangulate_polygon
+from .uv import texture_layout
+
+log = logging.getLogger(__name__)
+
+#: the simplification tolerance grows by this factor until the vertex cap is met
+_TOLERANCE_GROWTH = 1.4
+_MAX_TOLERANCE_STEPS = 10
+#: on vertical planes (walls), whose u axis is horizontal, a dominant edge direction within this
+#: many degrees of horizontal is taken to be exactly horizontal (floor and ceiling lines)
+_WALL_AXIS_PRIOR_DEG = 3.0
+#: |normal_z| below this counts as a vertical plane
+_VERTICAL_NZ = 0.1
+
+
+def _bounding_rectangle(ring: np.ndarray) -> np.ndarray:
+    box = cv2.boxPoints(cv2.minAreaRect(ring.astype(np.float32))).astype(float)
+    return oriented(box, ccw=True)
+
+
+def lowpoly_ring(contour: np.ndarray, config: MeshConfig, ccw: bool, axis_prior_deg: float = 0.0) -> np.ndarray:
+    """Simplify a dense ring to at most ``config.max_polygon_vertices`` vertices, raising the
+    tolerance from ``config.lowpoly_tolerance_m`` as needed (the bounding rectangle at worst)."""
+    tol = config.lowpoly_tolerance_m
+    ring = None
+    for _ in range(_MAX_TOLERANCE_STEPS):
+        ring = simplify_ring(contour, tol, config.regularise_angle_deg, axis_prior_deg=axis_prior_deg)
+        if ring is not None and len(ring) <= config.max_polygon_vertices:
+            break
+        tol *= _TOLERANCE_GROWTH
+    if ring is None or len(ring) > config.max_polygon_vertices:
+        ring = _bounding_rectangle(contour)
+    return oriented(ring, ccw=ccw)
+
+
+def lowpoly_polygon(outline: RasterOutline, config: MeshConfig,
+                    axis_prior_deg: float = 0.0) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The outline as a low-poly polygon (outer CCW, holes CW), grown by half a raster cell so its
+    edges lie on the edges of the support region rather than on its boundary cells' centres."""
+    half = 0.5 * outline.cell_m
+    outer = offset_ring(lowpoly_ring(outline.outer, config, ccw=True, axis_prior_deg=axis_prior_deg), half)
+    holes = []
+    for contour in sorted(outline.holes, key=lambda h: -abs(signed_area(h))):
+        if len(holes) >= config.max_holes:
+            break
+        if abs(signed_area(contour)) < config.min_hole_area_m2:
+            continue
+        hole = simplify_ring(contour, config.lowpoly_tolerance_m, config.regularise_angle_deg,
+                             axis_prior_deg=axis_prior_deg)
+        if hole is None or len(hole) > config.max_polygon_vertices:
+            continue
+        hole = offset_ring(oriented(hole, ccw=False), half)
+        if signed_area(hole) < 0 and polygon_is_valid(outer, holes + [hole]):
+            holes.append(hole)
+    return outer, holes
+
+
+def polygon_mesh(poly: PlanePolygon, config: MeshConfig) -> PlaneMesh:
+    """Triangulate a plane polygon and lift it to 3-D with per-plane UVs."""
+    holes = list(poly.holes)
+    while True:
+        try:
+            verts2d, faces = triangulate_polygon(poly.outer, holes)
+            break
+        except ValueError:
+            if not holes:
+                raise
+            holes = holes[:-1]  # drop the smallest hole and try again
+    b = poly.basis
+    rings = [oriented(poly.outer, ccw=True)] + [oriented(h, ccw=False) for h in holes]
+    layout = texture_layout(verts2d, config.texel_size_m, config.max_texture_px, config.texture_padding_px)
+    return PlaneMesh(plane_id=poly.plane_id, vertices=b.to_3d(verts2d), faces=faces,
+                     uv=layout.uv(verts2d), uv_metric=verts2d.astype(np.float64),
+                     outline=[b.to_3d(r) for r in rings])
+
+
+def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMesh]:
+    """One low-poly, triangulated, UV-mapped mesh per plane (planes with fewer than 3 support
+    points are skipped). Vertices in world metres; faces counter-clockwise seen from the normal."""
+    polys = []
+    for plane in planes:
+        pts = np.asarray(plane.points, float).reshape(-1, 3)
+        if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
+            continue
+        basis = plane_basis(plane.normal, plane.offset)
+        outline = support_outline(basis.to_2d(pts), config.support_spacing_m, config.close_gaps_m,
+                                  config.min_hole_area_m2)
+        if outline is None:
+            log.debug("plane %d: too few support points for an outline", plane.id)
+            continue
+        prior = _WALL_AXIS_PRIOR_DEG if abs(basis.normal[2]) < _VERTICAL_NZ else 0.0
+        outer, holes = lowpoly_polygon(outline, config, prior)
+        polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
+    if config.snap_distance_m > 0:
+        polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg)
+    meshes = []
+    for poly in polys:
+        mesh = polygon_mesh(poly, config)
+        if len(mesh.faces) == 0:
+            log.debug("plane %d: degenerate outline, no mesh", poly.plane_id)
+            continue
+        meshes.append(mesh)
+    return meshes

@@ -1,0 +1,121 @@
+"""Concave boundary (with holes) of a plane's support points, in plane coordinates.
+
+The support points (about one per voxel) are drawn into an occupancy raster finer than the voxel
+spacing, each point covering its voxel's footprint; a morphological close bridges missing voxels;
+the largest connected part is kept, holes smaller than a threshold are filled, and
+``cv2.findContours`` with a two-level hierarchy gives the outer ring and the holes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .polygon import oriented
+
+#: raster cells per support spacing (odd, so that one point's footprint is a centred square)
+_CELLS_PER_SPACING = 3
+#: the raster never gets larger than this many cells on a side (the cell grows instead)
+_MAX_RASTER_PX = 4096
+
+
+@dataclass
+class RasterOutline:
+    """outer: (K, 2) CCW ring of boundary-cell centres, metres; holes: CW rings, metres.
+    cell_m: raster cell size; the region's true edge lies half a cell beyond these rings.
+    mask: (H, W) uint8 region raster (row = v, column = u); origin_m: plane coords of cell (0, 0)'s
+    corner; area_m2: area of the region raster; dropped_area_m2: area of the other parts."""
+
+    outer: np.ndarray
+    holes: list[np.ndarray]
+    cell_m: float
+    mask: np.ndarray
+    origin_m: np.ndarray
+    area_m2: float
+    dropped_area_m2: float = 0.0
+
+
+def estimate_spacing(points_2d: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Typical distance between neighbouring support points, metres (clamped to 5 mm .. 25 cm)."""
+    p = np.asarray(points_2d, float)
+    if len(p) < 2:
+        return 0.04
+    if len(p) > sample:
+        p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
+    k = min(5, len(p))
+    d, _ = cKDTree(p).query(p, k=k)
+    d = d[:, 1:].mean(axis=1)  # mean distance to the (up to) 4 nearest neighbours: robust to jitter
+    d = d[d > 1e-6]
+    if len(d) == 0:
+        return 0.04
+    return float(np.clip(np.median(d), 0.005, 0.25))
+
+
+def _contour_to_metres(contour: np.ndarray, origin_m: np.ndarray, cell_m: float) -> np.ndarray:
+    c = contour.reshape(-1, 2).astype(float)  # (x = column, y = row)
+    return origin_m + (c + 0.5) * cell_m
+
+
+def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
+                    min_hole_area_m2: float = 0.02) -> RasterOutline | None:
+    """Outline of points (N, 2) plane metres. ``spacing_m``: support spacing (estimated when None);
+    ``close_m``: gaps up to about this wide are bridged; holes under ``min_hole_area_m2`` are filled.
+    None when there are fewer than 3 points."""
+    p = np.asarray(points_2d, float).reshape(-1, 2)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) < 3:
+        return None
+    spacing = float(spacing_m) if spacing_m else estimate_spacing(p)
+    cell = spacing / _CELLS_PER_SPACING
+    close_px = max(1, int(round(close_m / cell)))
+    pad = close_px + 4
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    extent_px = (hi - lo) / cell + 2 * pad
+    if extent_px.max() > _MAX_RASTER_PX:
+        cell *= extent_px.max() / _MAX_RASTER_PX
+        close_px = max(1, int(round(close_m / cell)))
+        pad = close_px + 4
+    origin = lo - (pad + 0.5) * cell  # the lowest point sits on a cell centre
+    idx = np.floor((p - origin) / cell).astype(np.int64)
+    w, h = int(idx[:, 0].max()) + pad + 1, int(idx[:, 1].max()) + pad + 1
+    mask = np.zeros((h, w), np.uint8)
+    mask[idx[:, 1], idx[:, 0]] = 1
+    foot = max(1, int(round(spacing / cell)))
+    foot += 1 - foot % 2
+    mask = cv2.dilate(mask, np.ones((foot, foot), np.uint8))
+    if close_px > 1:
+        k = close_px + 1 - close_px % 2
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n < 2:
+        return None
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = 1 + int(np.argmax(areas))
+    dropped = float(areas.sum() - areas[keep - 1]) * cell * cell
+    mask = (labels == keep).astype(np.uint8)
+    # fill small holes: background components (4-connected) that do not touch the border
+    nb, blabels, bstats, _ = cv2.connectedComponentsWithStats(1 - mask, connectivity=4)
+    border = np.unique(np.concatenate([blabels[0], blabels[-1], blabels[:, 0], blabels[:, -1]]))
+    small = np.flatnonzero(bstats[:, cv2.CC_STAT_AREA] * cell * cell < min_hole_area_m2)
+    small = np.setdiff1d(small, border)
+    if len(small):
+        mask[np.isin(blabels, small)] = 1
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    hierarchy = hierarchy[0]
+    tops = [i for i in range(len(contours)) if hierarchy[i][3] < 0]
+    top = max(tops, key=lambda i: cv2.contourArea(contours[i]))
+    outer = oriented(_contour_to_metres(contours[top], origin, cell), ccw=True)
+    holes = []
+    child = hierarchy[top][2]
+    while child >= 0:
+        ring = _contour_to_metres(contours[child], origin, cell)
+        if len(ring) >= 3:
+            holes.append(oriented(ring, ccw=False))
+        child = hierarchy[child][0]
+    return RasterOutline(outer=outer, holes=holes, cell_m=cell, mask=mask, origin_m=origin,
+                         area_m2=float(mask.sum()) * cell * cell, dropped_area_m2=dropped)

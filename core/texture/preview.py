@@ -1,0 +1,94 @@
+"""Textured renders of the plane meshes: previews and held-out-view quality checks."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..io.frames import FrameSequence
+from ..planes import PlaneMesh
+from .raster import mesh_frame, render_planes
+
+
+def _uv_from_plane(mesh: PlaneMesh) -> np.ndarray:
+    """(2, 3) affine map plane coords (uv_metric) -> uv, fitted on the vertices (exact)."""
+    uvm = np.asarray(mesh.uv_metric, float)
+    A = np.c_[uvm, np.ones(len(uvm))]
+    coef, *_ = np.linalg.lstsq(A, np.asarray(mesh.uv, float), rcond=None)
+    return coef.T
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear sample (N, 3) float32 of image at pixel coords (centres at +0.5), edge-clamped."""
+    h, w = image.shape[:2]
+    xf, yf = np.clip(x - 0.5, 0, w - 1), np.clip(y - 0.5, 0, h - 1)
+    x0, y0 = np.floor(xf).astype(np.int64), np.floor(yf).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    ax, ay = (xf - x0)[:, None], (yf - y0)[:, None]
+    img = image.astype(np.float32)
+    top = img[y0, x0] * (1 - ax) + img[y0, x1] * ax
+    bot = img[y1, x0] * (1 - ax) + img[y1, x1] * ax
+    return top * (1 - ay) + bot * ay
+
+
+def render_textured(meshes: list[PlaneMesh], K: np.ndarray, pose: np.ndarray, width: int,
+                    height: int, background: tuple[int, int, int] = (0, 0, 0)) -> tuple[np.ndarray, np.ndarray]:
+    """Render the textured plane meshes from a camera (K pixels, pose camera-to-world, OpenCV axes).
+
+    Returns (color (h, w, 3) uint8 RGB, mask (h, w) bool: pixels that show a plane). Meshes
+    without an image are drawn mid grey."""
+    render = render_planes(meshes, K, pose, width, height, [mesh_frame(m) for m in meshes], with_coords=True)
+    color = np.empty((height, width, 3), np.uint8)
+    color[:] = background
+    for mi, mesh in enumerate(meshes):
+        ys, xs = np.nonzero(render.index == mi)
+        if len(ys) == 0:
+            continue
+        if mesh.image is None or mesh.uv is None:
+            color[ys, xs] = 128
+            continue
+        M = _uv_from_plane(mesh)
+        p2 = render.coords[ys, xs].astype(np.float64)
+        uv = p2 @ M[:, :2].T + M[:, 2]
+        h, w = mesh.image.shape[:2]
+        col = _bilinear(mesh.image, uv[:, 0] * w, (1 - uv[:, 1]) * h)
+        color[ys, xs] = np.clip(np.round(col), 0, 255).astype(np.uint8)
+    return color, render.index >= 0
+
+
+def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR (dB, peak 255) between two uint8 images over the pixels where mask is True."""
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return float("nan")
+    diff = a.astype(np.float64)[m] - b.astype(np.float64)[m]
+    mse = float((diff ** 2).mean())
+    return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
+
+
+def write_preview_png(meshes: list[PlaneMesh], sequence: FrameSequence, frame_index: int,
+                      path: str | os.PathLike, side_by_side: bool = True) -> Path:
+    """Render the textured meshes from frame ``frame_index``'s viewpoint and write a PNG (the
+    frame itself on the left when ``side_by_side``). Written atomically; returns the path."""
+    frame = sequence.frame(frame_index)
+    h, w = frame.color.shape[:2]
+    render, _ = render_textured(meshes, frame.K_color, frame.pose, w, h)
+    image = np.concatenate([frame.color, render], axis=1) if side_by_side else render
+    path = Path(path)
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError(f"could not encode the preview of frame {frame_index}")
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

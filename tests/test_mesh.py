@@ -1,0 +1,281 @@
+"""Plane meshing: outlines, low-poly simplification, snapping, triangulation, UVs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings, strategies as st
+
+from planarrecon_blender.core.config import MeshConfig
+from planarrecon_blender.core.mesh.basis import plane_basis
+from planarrecon_blender.core.mesh.build import build_plane_meshes
+from planarrecon_blender.core.mesh.outline import support_outline
+from planarrecon_blender.core.mesh.polygon import (points_in_polygon, polygon_area, polygon_is_valid,
+                                                     signed_area)
+from planarrecon_blender.core.mesh.simplify import simplify_ring
+from planarrecon_blender.core.mesh.triangulate import triangulate_polygon
+from planarrecon_blender.core.mesh.uv import build_atlas
+from planarrecon_blender.core.planes import Plane
+from tests.scenes import Quad, room_scene
+
+
+def quad_points(q: Quad, spacing: float = 0.04, jitter: float = 0.0, rng=None,
+                holes: list[tuple[float, float, float, float]] = (),
+                trim: tuple[float, float, float, float] = (0, 0, 0, 0)) -> np.ndarray:
+    """Support points on a quad, one per ``spacing`` (voxel-centre grid), metres. ``holes``:
+    (a0, a1, b0, b1) rectangles in the quad's (u, v) metres left empty; ``trim``: metres left
+    empty at the (a-low, a-high, b-low, b-high) sides."""
+    a = np.arange(spacing / 2 + trim[0], q.size_u - trim[1], spacing)
+    b = np.arange(spacing / 2 + trim[2], q.size_v - trim[3], spacing)
+    A, B = (x.ravel() for x in np.meshgrid(a, b))
+    if jitter:
+        A = A + rng.normal(0, jitter, A.shape)
+        B = B + rng.normal(0, jitter, B.shape)
+    keep = np.ones(len(A), bool)
+    for a0, a1, b0, b1 in holes:
+        keep &= ~((A > a0) & (A < a1) & (B > b0) & (B < b1))
+    A, B = A[keep], B[keep]
+    return (q.origin + A[:, None] * q.u_axis + B[:, None] * q.v_axis).astype(np.float32)
+
+
+def planes_from_quads(quads: list[Quad], spacing: float = 0.04, jitter: float = 0.0, seed: int = 0,
+                      holes: dict[int, list] | None = None, trims: dict[int, tuple] | None = None) -> list[Plane]:
+    """Planes with support points sampled on each quad (as a reconstruction would give them)."""
+    rng = np.random.default_rng(seed)
+    planes = []
+    for q in quads:
+        pts = quad_points(q, spacing, jitter, rng, (holes or {}).get(q.plane_id, ()),
+                          (trims or {}).get(q.plane_id, (0, 0, 0, 0)))
+        planes.append(Plane(q.plane_id, q.normal, q.offset, pts, float(len(pts))))
+    return planes
+
+
+def floor_quad(w: float, d: float, angle_deg: float = 0.0, z: float = 0.0) -> Quad:
+    t = np.radians(angle_deg)
+    u = np.array([np.cos(t), np.sin(t), 0.0])
+    v = np.array([-np.sin(t), np.cos(t), 0.0])
+    return Quad(1, np.array([0.3, -0.2, z]), u, v, w, d, np.zeros((8, 8, 3), np.uint8))
+
+
+@pytest.mark.parametrize("angle_deg,jitter", [(0, 0.0), (30, 0.0), (7, 0.01), (0, 0.012)])
+def test_rectangle_stays_four_vertices(angle_deg, jitter):
+    q = floor_quad(2.4, 1.6, angle_deg)
+    plane = planes_from_quads([q], jitter=jitter, seed=3)[0]
+    (mesh,) = build_plane_meshes([plane], MeshConfig())
+    outer = mesh.outline[0]
+    assert len(outer) == 4 and len(mesh.outline) == 1
+    assert len(mesh.faces) == 2
+    # square corners and the true extent within about a centimetre (points stop 2 cm short of the edge)
+    e = np.roll(outer, -1, axis=0) - outer
+    cosines = np.abs((e * np.roll(e, -1, axis=0)).sum(1)) / np.linalg.norm(e, axis=1) / np.linalg.norm(np.roll(e, -1, axis=0), axis=1)
+    assert cosines.max() < 1e-6
+    assert abs(mesh.area - 2.4 * 1.6) < 0.04 * (2.4 + 1.6) * 2 * 0.5
+
+
+def test_l_shape_keeps_its_six_square_corners():
+    q = floor_quad(3.0, 2.0)
+    pts = quad_points(q, holes=[(1.8, 9, 1.1, 9)])
+    (mesh,) = build_plane_meshes([Plane(1, q.normal, q.offset, pts)], MeshConfig())
+    outer = mesh.outline[0]
+    assert len(outer) == 6
+    assert abs(mesh.area - (3.0 * 2.0 - 1.2 * 0.9)) < 0.05
+
+
+def test_large_noisy_plane_fits_the_vertex_cap():
+    rng = np.random.default_rng(0)
+    # a disc: no straight edges at all, the tolerance must grow until 16 vertices suffice
+    r = np.sqrt(rng.uniform(0, 1, 6000)) * 1.5
+    t = rng.uniform(0, 2 * np.pi, 6000)
+    pts = np.stack([r * np.cos(t), r * np.sin(t), np.full_like(r, 0.5)], axis=1).astype(np.float32)
+    (mesh,) = build_plane_meshes([Plane(4, np.array([0, 0, 1.0]), -0.5, pts)], MeshConfig())
+    assert 3 <= len(mesh.outline[0]) <= 16
+    assert abs(mesh.area - np.pi * 1.5 ** 2) < 0.1 * np.pi * 1.5 ** 2
+
+
+def test_wall_with_window_gives_one_hole_that_triangles_do_not_cover():
+    quads = room_scene(seed=0, table=False)
+    wall = next(q for q in quads if abs(q.normal[1]) > 0.9)
+    window = (1.0, 2.2, 0.9, 1.8)
+    plane = planes_from_quads([wall], holes={wall.plane_id: [window]})[0]
+    (mesh,) = build_plane_meshes([plane], MeshConfig())
+    assert len(mesh.outline) == 2  # outer + one hole
+    assert len(mesh.outline[0]) == 4 and len(mesh.outline[1]) == 4
+    b = plane_basis(plane.normal, plane.offset)
+    # sample the window: no triangle covers it
+    rng = np.random.default_rng(1)
+    a = rng.uniform(window[0] + 0.05, window[1] - 0.05, 500)
+    c = rng.uniform(window[2] + 0.05, window[3] - 0.05, 500)
+    inside_window = b.to_2d(wall.origin + a[:, None] * wall.u_axis + c[:, None] * wall.v_axis)
+    v2 = b.to_2d(mesh.vertices)
+    tri = v2[mesh.faces]
+    covered = np.zeros(len(inside_window), bool)
+    for t in tri:
+        d = [(t[(k + 1) % 3, 0] - t[k, 0]) * (inside_window[:, 1] - t[k, 1]) -
+             (t[(k + 1) % 3, 1] - t[k, 1]) * (inside_window[:, 0] - t[k, 0]) for k in range(3)]
+        covered |= (d[0] >= 0) & (d[1] >= 0) & (d[2] >= 0)
+    assert not covered.any()
+    # and the wall around it is covered: area = wall - window (within the sampling's half voxel)
+    expect = wall.size_u * wall.size_v - (window[1] - window[0]) * (window[3] - window[2])
+    assert abs(mesh.area - expect) / expect < 0.03
+
+
+def test_snapping_closes_a_gap_between_wall_and_floor():
+    quads = room_scene(seed=0, table=False)
+    floor = next(q for q in quads if q.normal[2] > 0.9)
+    wall = next(q for q in quads if q.normal[1] > 0.9)  # the y = 0 wall
+    # the wall's support stops 6 cm above the floor, the floor's 5 cm before the wall
+    assert np.allclose(floor.origin, 0) and np.allclose(wall.origin, 0)  # both start at the corner
+    trims = {wall.plane_id: (0.06, 0, 0, 0) if abs(wall.u_axis[2]) > 0.9 else (0, 0, 0.06, 0),
+             floor.plane_id: (0.05, 0, 0, 0) if abs(floor.u_axis[1]) > 0.9 else (0, 0, 0.05, 0)}
+    planes = planes_from_quads([floor, wall], trims=trims)
+    unsnapped = build_plane_meshes(planes, MeshConfig(snap_distance_m=0.0))
+    snapped = build_plane_meshes(planes, MeshConfig())
+    for meshes, should_meet in ((unsnapped, False), (snapped, True)):
+        fm, wm = meshes
+        wall_bottom = wm.vertices[:, 2].min()
+        floor_near_wall = fm.vertices[:, 1].min()
+        meets = abs(wall_bottom) < 1e-6 and abs(floor_near_wall) < 1e-6
+        assert meets == should_meet, (wall_bottom, floor_near_wall)
+    # the snapped wall's bottom corners lie on the floor polygon's edge
+    fm, wm = snapped
+    bottom = wm.vertices[np.abs(wm.vertices[:, 2]) < 1e-6]
+    assert len(bottom) == 2
+    fb = plane_basis(planes[0].normal, planes[0].offset)
+    from planarrecon_blender.core.mesh.polygon import distance_to_rings
+    assert distance_to_rings(fb.to_2d(bottom), [fb.to_2d(fm.outline[0])]).max() < 0.05
+
+
+def test_room_corners_are_exact_triple_points():
+    quads = room_scene(seed=2)
+    meshes = build_plane_meshes(planes_from_quads(quads, jitter=0.008, seed=5), MeshConfig())
+    assert len(meshes) == len(quads)
+    by_id = {q.plane_id: q for q in quads}
+    for m in meshes:
+        q = by_id[m.plane_id]
+        corners = np.array([q.origin + a * q.u_axis + b * q.v_axis for a in (0, q.size_u) for b in (0, q.size_v)])
+        assert len(m.outline[0]) == 4, m.plane_id
+        d = np.linalg.norm(m.outline[0][:, None] - corners[None], axis=-1).min(axis=1)
+        assert d.max() < 1e-6, (m.plane_id, d)
+        assert np.abs(m.vertices @ q.normal + q.offset).max() < 1e-9  # on the plane
+
+
+def test_every_large_plane_is_one_polygon_of_at_most_16_vertices():
+    quads = room_scene(seed=4)
+    meshes = build_plane_meshes(planes_from_quads(quads, jitter=0.01, seed=1), MeshConfig())
+    for m in meshes:
+        if m.area > 0.25:
+            assert len(m.outline[0]) <= 16
+            assert polygon_is_valid(*_rings_2d(m))
+
+
+def _rings_2d(mesh):
+    n = np.cross(mesh.vertices[mesh.faces[0, 1]] - mesh.vertices[mesh.faces[0, 0]],
+                 mesh.vertices[mesh.faces[0, 2]] - mesh.vertices[mesh.faces[0, 0]])
+    n /= np.linalg.norm(n)
+    b = plane_basis(n, -float(n @ mesh.vertices[0]))
+    rings = [b.to_2d(r) for r in mesh.outline]
+    return rings[0], rings[1:]
+
+
+def _random_polygon(draw_values, n: int, holes: int):
+    """A star-shaped polygon around the origin and up to ``holes`` small square holes."""
+    radii, jitter = draw_values
+    angles = np.sort(np.linspace(0, 2 * np.pi, n, endpoint=False) + jitter[:n] * (np.pi / n) * 0.5)
+    r = 1.5 + 1.5 * radii[:n]
+    outer = np.stack([r * np.cos(angles), r * np.sin(angles)], axis=1)
+    hole_list = []
+    for k in range(holes):
+        c = 0.35 * np.array([np.cos(2 * np.pi * k / max(holes, 1)), np.sin(2 * np.pi * k / max(holes, 1))])
+        s = 0.1
+        hole_list.append(c + np.array([[-s, -s], [-s, s], [s, s], [s, -s]]))  # clockwise
+    return outer, hole_list
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(3, 24), holes=st.integers(0, 3),
+       radii=st.lists(st.floats(0, 1), min_size=24, max_size=24),
+       jitter=st.lists(st.floats(-1, 1), min_size=24, max_size=24))
+def test_triangulation_area_equals_polygon_area_without_degenerate_triangles(n, holes, radii, jitter):
+    outer, hole_list = _random_polygon((np.array(radii), np.array(jitter)), n, holes)
+    assume(polygon_is_valid(outer, hole_list))
+    verts, faces = triangulate_polygon(outer, hole_list)
+    assert len(verts) == n + 4 * holes  # no added vertices
+    assert len(faces) == n + 4 * holes - 2 + 2 * holes  # Euler: every vertex used, one face per ear
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    area = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    assert (area > 1e-9).all()  # counter-clockwise, none degenerate
+    assert abs(area.sum() - polygon_area(outer, hole_list)) < 1e-9 * max(1.0, area.sum())
+    # triangles lie inside the polygon (their centroids are) and so, with equal area, do not overlap
+    assert points_in_polygon((a + b + c) / 3, outer, hole_list).all()
+
+
+def test_triangulation_prefers_well_shaped_triangles():
+    # a long thin hexagon: the constrained Delaunay result avoids needle triangles from one fan
+    outer = np.array([[0, 0], [2, -0.3], [4, 0], [4, 1], [2, 1.3], [0, 1]], float)
+    verts, faces = triangulate_polygon(outer)
+    tri = verts[faces]
+
+    def min_angle(t):
+        angs = []
+        for k in range(3):
+            u, v = t[(k + 1) % 3] - t[k], t[(k + 2) % 3] - t[k]
+            angs.append(np.degrees(np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1, 1))))
+        return min(angs)
+    assert min(min_angle(t) for t in tri) > 15
+
+
+def test_uvs_are_in_the_unit_square_at_the_texel_size():
+    cfg = MeshConfig(texel_size_m=0.02, max_texture_px=256)
+    meshes = build_plane_meshes(planes_from_quads(room_scene(seed=0)), cfg)
+    for m in meshes:
+        assert m.uv.dtype == np.float32 and m.uv.shape == (len(m.vertices), 2)
+        assert m.uv.min() >= 0 and m.uv.max() <= 1
+        # metric uv spans the polygon: uv scale = texel size x image size (capped at 256 px)
+        span_m = np.ptp(m.uv_metric, axis=0)
+        span_uv = np.ptp(m.uv.astype(float), axis=0)
+        size_px = span_m / span_uv / max(cfg.texel_size_m, span_m.max() / (256 - 2 * cfg.texture_padding_px))
+        assert (size_px <= 256 + 1e-6).all()
+
+
+def test_atlas_keeps_texel_density_and_uvs_in_range():
+    meshes = build_plane_meshes(planes_from_quads(room_scene(seed=0)), MeshConfig(texel_size_m=0.02))
+    rng = np.random.default_rng(0)
+    for m in meshes:  # per-plane images of the layout's size
+        w = int(round(np.ptp(m.uv_metric[:, 0]) / np.ptp(m.uv[:, 0].astype(float)) / 0.02))
+        h = int(round(np.ptp(m.uv_metric[:, 1]) / np.ptp(m.uv[:, 1].astype(float)) / 0.02))
+        m.image = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    atlas = build_atlas(meshes, padding_px=4)
+    H, W = atlas.image.shape[:2]
+    for m, vmap, faces, uv in zip(meshes, atlas.vertex_maps, atlas.faces, atlas.uvs):
+        assert uv.min() >= 0 and uv.max() <= 1
+        assert len(faces) == len(m.faces)
+        # same scale: atlas pixels per metre == plane image pixels per metre
+        span_px = np.ptp(uv.astype(float) * [W, H], axis=0)
+        assert np.allclose(span_px, np.ptp(m.uv_metric[vmap], axis=0) / 0.02, rtol=0.02)
+        # the texels were copied: points inside the first triangle show the same texel in both
+        lam = rng.dirichlet(np.ones(3), 20)
+        tri = faces[0]
+        src_uv = lam @ m.uv[vmap][tri].astype(float)
+        dst_uv = lam @ uv[tri].astype(float)
+        h, w = m.image.shape[:2]
+        src = m.image[((1 - src_uv[:, 1]) * h).astype(int), (src_uv[:, 0] * w).astype(int)]
+        dst = atlas.image[((1 - dst_uv[:, 1]) * H).astype(int), (dst_uv[:, 0] * W).astype(int)]
+        assert np.abs(src.astype(int) - dst.astype(int)).max() <= 1
+
+
+def test_outline_and_simplify_directly():
+    q = floor_quad(1.0, 1.0)
+    b = plane_basis(q.normal, q.offset)
+    outline = support_outline(b.to_2d(quad_points(q)))
+    assert outline is not None and outline.holes == []
+    ring = simplify_ring(outline.outer, 0.03)
+    assert len(ring) == 4 and signed_area(ring) > 0
+    assert support_outline(np.zeros((2, 2))) is None
+
+
+def test_degenerate_planes_are_skipped():
+    cfg = MeshConfig()
+    line = np.stack([np.linspace(0, 1, 30), np.zeros(30), np.zeros(30)], axis=1).astype(np.float32)
+    planes = [Plane(1, np.array([0, 0, 1.0]), 0.0, line[:2]),
+              Plane(2, np.array([0, 0, 0.0]), 0.0, line)]
+    assert build_plane_meshes(planes, cfg) == []
