@@ -1,4 +1,5 @@
-"""``planarrecon reconstruct SEQ --out DIR``: posed sequence -> planes.json, planes.ply, planes_mesh.ply.
+"""``planarrecon reconstruct SEQ --out DIR``: posed sequence -> planes.json, planes.ply, planes_mesh.ply,
+and (unless --no-texture) the textured planes.glb, planes.obj/.mtl/.png and a preview.png.
 
 Ctrl-C stops the run and still writes the planes built so far.
 """
@@ -31,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CPU threads for torch (default: torch's choice; 1 is much faster on a busy machine)")
     parser.add_argument("--save-surface", action="store_true",
                         help="also write surface.npz: every fragment's surface points, normals, weights, fragment")
+    parser.add_argument("--no-texture", action="store_true",
+                        help="skip texture baking and the textured exports (GLB, OBJ, preview)")
+    parser.add_argument("--texel-size", type=float, default=None, metavar="M",
+                        help="texture resolution, metres per texel (0.01)")
+    parser.add_argument("--lowpoly-tolerance", type=float, default=None, metavar="M",
+                        help="polygon simplification tolerance, metres (0.03)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -54,6 +61,14 @@ def config_from_args(args: argparse.Namespace):
         if args.fragment_keyframes < 1:
             raise SystemExit("planarrecon reconstruct: --fragment-keyframes must be >= 1")
         cfg.fragment_keyframes = int(args.fragment_keyframes)
+    if args.texel_size is not None:
+        if not args.texel_size > 0:
+            raise SystemExit("planarrecon reconstruct: --texel-size must be positive")
+        cfg.mesh.texel_size_m = float(args.texel_size)
+    if args.lowpoly_tolerance is not None:
+        if not args.lowpoly_tolerance > 0:
+            raise SystemExit("planarrecon reconstruct: --lowpoly-tolerance must be positive")
+        cfg.mesh.lowpoly_tolerance_m = float(args.lowpoly_tolerance)
     return cfg
 
 
@@ -93,12 +108,30 @@ def surface_npz_bytes(chunks: list[tuple]) -> bytes:
     return buf.getvalue()
 
 
+def write_textured_outputs(meshes, sequence, result, out_dir) -> dict:
+    """Bake the keyframes into the plane meshes, then write planes.glb, planes.obj/.mtl/.png,
+    planes_textured.ply and preview.png (the middle keyframe beside its render)."""
+    from ..io.export_mesh import export_meshes
+    from ..texture.bake import bake_textures
+    from ..texture.preview import write_preview_png
+
+    bake_textures(meshes, sequence, result.keyframe_indices, result.config.mesh)
+    by_id = {p.id: p for p in result.planes}
+    extras = {m.plane_id: {"plane_id": int(m.plane_id), "label": by_id[m.plane_id].label}
+              for m in meshes if m.plane_id in by_id}
+    written = {f"planes.{kind}" if kind != "ply" else "planes_textured.ply": path
+               for kind, path in export_meshes(meshes, out_dir, extras=extras).items()}
+    middle = result.keyframe_indices[len(result.keyframe_indices) // 2]
+    written["preview.png"] = write_preview_png(meshes, sequence, middle, Path(out_dir) / "preview.png")
+    return written
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
     from tqdm import tqdm
 
-    from ..io.export import write_bytes_atomic, write_outputs
+    from ..io.export import build_meshes, write_bytes_atomic, write_outputs
     from ..io.open import open_sequence
     from .. import pipeline as pipeline_module
     from ..pipeline import Reconstructor
@@ -143,7 +176,10 @@ def run(args: argparse.Namespace) -> int:
     result = reconstructor.result
     if interrupted:
         print(f"interrupted: writing the {len(result.planes)} planes built so far", file=sys.stderr)
-    paths = write_outputs(result, args.out)
+    meshes, _source = build_meshes(result.planes, cfg.mesh)
+    paths = write_outputs(result, args.out, meshes)
+    if not args.no_texture and meshes and result.keyframe_indices:
+        paths.update(write_textured_outputs(meshes, sequence, result, args.out))
     if args.save_surface:
         paths["surface.npz"] = write_bytes_atomic(Path(args.out) / "surface.npz", surface_npz_bytes(surface_chunks))
     for line in summary_lines(result, paths):
