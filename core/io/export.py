@@ -12,14 +12,13 @@ support points, fan-triangulated.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
 from ..planes import Plane, PlaneMesh
+from .atomic import write_bytes_atomic
 
 #: label thresholds (the defaults of TrackConfig.label_angle_deg / label_min_area_m2):
 #: horizontal = normal within this angle of +-z, vertical = within it of the xy plane, degrees
@@ -32,24 +31,7 @@ FLOOR_CEILING_TOLERANCE_M = 0.15
 
 # ----------------------------------------------------------------------------- atomic writing
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+
 
 
 def _ply_type(dtype: np.dtype) -> str:

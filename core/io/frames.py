@@ -6,8 +6,8 @@ OpenCV (x right, y down, z forward). Poses are 4x4 camera-to-world, float64.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Iterator, Protocol, Sequence as _Seq
+from dataclasses import dataclass
+from typing import Iterator, Protocol
 
 import numpy as np
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from ..errors import InputError
 from .frames import Frame
-from .images import encode_image, image_size, read_color_rgb, read_depth_uint16, write_bytes_atomic
+from .atomic import write_bytes_atomic
+from .images import encode_image, image_size, read_color_rgb, read_depth_uint16
 from .upright import estimate_world_from_input
 
 COLOR_EXTENSIONS = (".jpg", ".jpeg", ".png")

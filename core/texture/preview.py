@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -12,6 +11,7 @@ import numpy as np
 from ..io.frames import FrameSequence
 from ..planes import PlaneMesh
 from .raster import mesh_frame, render_planes
+from ..io.atomic import write_bytes_atomic
 
 
 def _uv_from_plane(mesh: PlaneMesh) -> np.ndarray:
@@ -82,13 +82,5 @@ def write_preview_png(meshes: list[PlaneMesh], sequence: FrameSequence, frame_in
     ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"could not encode the preview of frame {frame_index}")
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_bytes_atomic(path, data.tobytes())
     return path
