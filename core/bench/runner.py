@@ -63,13 +63,10 @@ def ensure_scene(scenes_dir: Path, seed: int, frames: int, size: str, log_dir: P
 
 
 def evaluate(pred_dir: Path, scene: Path) -> dict[str, Any]:
-    """The metrics of ``planarrecon eval`` for one prediction folder."""
-    from ..eval.loading import load_ground_truth, load_prediction
-    from ..eval.metrics import evaluate_meshes
+    """The metrics of ``planarrecon eval`` for one prediction folder (observed GT, as the command)."""
+    from ..eval.evaluate import evaluate_paths
 
-    gt = load_ground_truth(scene)
-    pred = load_prediction(pred_dir)
-    return evaluate_meshes(pred.vertices, pred.faces, pred.face_labels, gt.vertices, gt.faces, gt.face_labels)
+    return evaluate_paths(pred_dir, scene)
 
 
 def summarise_metrics(result: dict[str, Any]) -> dict[str, Any]:

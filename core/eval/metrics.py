@@ -20,6 +20,23 @@ Protocol (see DESIGN.md, "Metrics"):
   predicted plane with the smallest mean GT->pred point distance ("fidelity"),
   then the mean pred->GT distance of that matched plane ("accuracy"); distances
   clipped at 1 m; both averaged with the GT plane's point count as weight.
+
+Observed GT (``gt_observed``, see ``visibility.py``): a synthetic GT mesh holds
+the whole room, also surface the capture never saw, while ScanNet's GT (built from
+the scan) holds only observed surface. When a boolean mask of the observed GT
+points is given, the GT side is cropped like this (the prediction never is):
+
+* the *completeness* side -- Comp, Recall, the segmentation (RI, VOI, SC) and the
+  per-plane fidelity and ranking -- uses the OBSERVED GT points only, so surface
+  nobody saw does not count as missed;
+* the *accuracy* side -- Acc, Precision and the per-plane accuracy -- measures
+  the prediction against the FULL GT, so a correct plane that extends over
+  unobserved (but real) surface is not penalised; a prediction counts against
+  precision only where it is far from any GT surface.
+
+The GT scored against itself therefore stays perfect (precision against the
+full GT = 1, recall against the observed GT = 1). The full-GT geometry and
+segmentation numbers are kept in the result under ``full_gt``.
 """
 
 from __future__ import annotations
@@ -147,35 +164,62 @@ def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndar
     return np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64)
 
 
+def geometry_from_distances(d_acc: np.ndarray, d_comp: np.ndarray, threshold_m: float) -> dict:
+    """Acc, Comp, Chamfer (metres), Precision, Recall, F from NN distances (metres).
+
+    ``d_acc``: pred -> GT distances; ``d_comp``: GT -> pred distances (non-empty).
+    """
+    precision = float(np.mean(d_acc < threshold_m))
+    recall = float(np.mean(d_comp < threshold_m))
+    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    acc, comp = float(np.mean(d_acc)), float(np.mean(d_comp))
+    return {
+        "threshold_m": float(threshold_m), "acc_m": acc, "comp_m": comp, "chamfer_m": 0.5 * (acc + comp),
+        "precision": precision, "recall": recall, "fscore": float(fscore),
+    }
+
+
+def _empty_geometry(threshold_m: float) -> dict:
+    return {"threshold_m": float(threshold_m), "acc_m": None, "comp_m": None, "chamfer_m": None,
+            "precision": 0.0, "recall": 0.0, "fscore": 0.0}
+
+
 def geometry_metrics(
-    pred_points: np.ndarray, gt_points: np.ndarray, threshold_m: float = DEFAULT_THRESHOLD_M
+    pred_points: np.ndarray,
+    gt_points: np.ndarray,
+    threshold_m: float = DEFAULT_THRESHOLD_M,
+    gt_observed: np.ndarray | None = None,
 ) -> dict:
     """Acc, Comp, Chamfer (metres), Precision, Recall, F-score at ``threshold_m``.
 
     Acc = mean d(pred -> gt), Comp = mean d(gt -> pred), Chamfer = (Acc + Comp) / 2,
     Prec = fraction of pred points within ``threshold_m`` (strictly less) of GT,
     Recall = the same for GT points, F = 2PR / (P + R) (0 when P + R = 0).
+    ``gt_observed`` (N,) bool over ``gt_points``: Acc and Prec still use every GT
+    point, Comp and Recall only the observed ones (see the module docstring).
     With no predicted points: P = R = F = 0 and the distances are None.
     """
     gt_points = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
     pred_points = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
     if len(gt_points) == 0:
         raise ValueError("geometry_metrics: the GT point set is empty")
-    result = {"threshold_m": float(threshold_m)}
+    observed = _check_observed(gt_observed, len(gt_points))
     if len(pred_points) == 0:
-        result.update(acc_m=None, comp_m=None, chamfer_m=None, precision=0.0, recall=0.0, fscore=0.0)
-        return result
+        return _empty_geometry(threshold_m)
     d_acc, _ = nearest_distances(pred_points, gt_points)
-    d_comp, _ = nearest_distances(gt_points, pred_points)
-    precision = float(np.mean(d_acc < threshold_m))
-    recall = float(np.mean(d_comp < threshold_m))
-    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
-    acc, comp = float(d_acc.mean()), float(d_comp.mean())
-    result.update(
-        acc_m=acc, comp_m=comp, chamfer_m=0.5 * (acc + comp),
-        precision=precision, recall=recall, fscore=float(fscore),
-    )
-    return result
+    d_comp, _ = nearest_distances(gt_points if observed is None else gt_points[observed], pred_points)
+    return geometry_from_distances(d_acc, d_comp, threshold_m)
+
+
+def _check_observed(gt_observed: np.ndarray | None, n_gt: int) -> np.ndarray | None:
+    if gt_observed is None:
+        return None
+    observed = np.asarray(gt_observed, dtype=bool).reshape(-1)
+    if len(observed) != n_gt:
+        raise ValueError(f"gt_observed has {len(observed)} entries for {n_gt} GT points")
+    if not observed.any():
+        raise ValueError("no GT point is observed: the observed GT is empty")
+    return observed
 
 
 # --------------------------------------------------------------------------- segmentation
@@ -301,6 +345,8 @@ def per_plane_metrics(
     gt_plane_area_m2: dict[int, float] | None = None,
     top_k: int = DEFAULT_TOP_K,
     max_dist_m: float = DEFAULT_MAX_DIST_M,
+    accuracy_gt_points: np.ndarray | None = None,
+    accuracy_gt_labels: np.ndarray | None = None,
 ) -> dict:
     """AirPlanes-style planar metrics over the ``top_k`` largest GT planes.
 
@@ -308,7 +354,9 @@ def per_plane_metrics(
     count; ties by id. For each, the match is the predicted plane with the
     smallest mean point-to-point distance from the GT plane's points to its points
     ("fidelity"); "accuracy" is the mean distance from the matched plane's points
-    back to the GT plane's points. Distances are clipped at ``max_dist_m``.
+    back to the GT plane's points -- to the points of that id in
+    ``accuracy_gt_points`` / ``accuracy_gt_labels`` when given (the full GT when
+    ``gt_points`` is the observed crop). Distances are clipped at ``max_dist_m``.
     fidelity_m / accuracy_m are means weighted by the GT plane's point count;
     planar_chamfer_m is their mean. With no prediction the distances are None.
     """
@@ -316,6 +364,11 @@ def per_plane_metrics(
     gt_labels = np.asarray(gt_labels, dtype=np.int64).reshape(-1)
     pred_points = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
     pred_labels = np.asarray(pred_labels, dtype=np.int64).reshape(-1)
+    if (accuracy_gt_points is None) != (accuracy_gt_labels is None):
+        raise ValueError("give both accuracy_gt_points and accuracy_gt_labels, or neither")
+    if accuracy_gt_points is not None:
+        accuracy_gt_points = np.asarray(accuracy_gt_points, dtype=np.float64).reshape(-1, 3)
+        accuracy_gt_labels = np.asarray(accuracy_gt_labels, dtype=np.int64).reshape(-1)
 
     ids, counts = np.unique(gt_labels, return_counts=True)
     size = counts.astype(np.float64)
@@ -344,7 +397,8 @@ def per_plane_metrics(
         for j in near:
             fidelity[j] = _clipped_mean_distance(g, pred_trees[j], max_dist_m)
         best = int(np.argmin(fidelity))  # first (lowest id) on ties
-        accuracy = _clipped_mean_distance(pred_sets[best], cKDTree(g), max_dist_m)
+        g_ref = g if accuracy_gt_points is None else accuracy_gt_points[accuracy_gt_labels == gid]
+        accuracy = _clipped_mean_distance(pred_sets[best], cKDTree(g_ref), max_dist_m)
         planes.append({
             "gt_id": gid,
             "gt_area_m2": None if gt_plane_area_m2 is None else float(gt_plane_area_m2.get(gid, 0.0)),
@@ -372,36 +426,107 @@ def evaluate_samples(
     threshold_m: float = DEFAULT_THRESHOLD_M,
     top_k: int = DEFAULT_TOP_K,
     max_dist_m: float = DEFAULT_MAX_DIST_M,
+    gt_observed: np.ndarray | None = None,
 ) -> dict:
     """All metrics from already sampled and downsampled point sets (metres, int labels).
 
     ``gt_points`` are the planar GT points only. An empty prediction gives a
     complete result with ``empty_prediction: True`` (F = P = R = SC = 0,
     distances / RI / VOI None) instead of failing.
+
+    ``gt_observed`` (N,) bool over the GT points: evaluate against the observed GT
+    (module docstring): Comp / Recall / segmentation / per-plane fidelity over the
+    observed points, Acc / Precision / per-plane accuracy against all of them. The
+    result then has ``gt_set: "observed"``, ``observed_fraction`` (observed share
+    of the GT points) and ``full_gt`` (geometry and segmentation against every GT
+    point, as without the mask). The per-plane ranking then uses each plane's
+    observed area (its full area times the observed share of its samples), which
+    is also what the per-plane entries report as ``gt_area_m2``. Without the
+    mask: ``gt_set: "full"``.
     """
     pred_points = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
+    pred_labels = np.asarray(pred_labels, dtype=np.int64).reshape(-1)
     gt_points = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    gt_labels = np.asarray(gt_labels, dtype=np.int64).reshape(-1)
     if len(gt_points) == 0:
         raise ValueError("the GT has no planar surface to evaluate against")
+    observed = _check_observed(gt_observed, len(gt_points))
     empty = len(pred_points) == 0
     if empty:
+        geometry_full = _empty_geometry(threshold_m)
+        geometry = _empty_geometry(threshold_m)
+        segmentation_full = empty_segmentation_metrics()
         segmentation = empty_segmentation_metrics()
     else:
-        transferred = transfer_labels(gt_points, pred_points, pred_labels)
-        segmentation = segmentation_metrics(gt_labels, transferred)
+        d_acc, _ = nearest_distances(pred_points, gt_points)
+        d_comp, nearest = nearest_distances(gt_points, pred_points)
+        transferred = pred_labels[nearest]
+        geometry_full = geometry_from_distances(d_acc, d_comp, threshold_m)
+        segmentation_full = segmentation_metrics(gt_labels, transferred)
+        if observed is None:
+            geometry, segmentation = geometry_full, segmentation_full
+        else:
+            geometry = geometry_from_distances(d_acc, d_comp[observed], threshold_m)
+            segmentation = segmentation_metrics(gt_labels[observed], transferred[observed])
+
+    n_pred_planes = int(len(np.unique(pred_labels))) if not empty else 0
+    n_gt_planes_full = int(len(np.unique(gt_labels)))
+    if observed is None:
+        per_plane = per_plane_metrics(
+            gt_points, gt_labels, pred_points, pred_labels, gt_plane_area_m2, top_k, max_dist_m
+        )
+        return {
+            "empty_prediction": bool(empty),
+            "gt_set": "full",
+            "observed_fraction": None,
+            "geometry": geometry_full,
+            "segmentation": segmentation_full,
+            "per_plane": per_plane,
+            "counts": {
+                "pred_points": int(len(pred_points)),
+                "gt_points": int(len(gt_points)),
+                "pred_planes": n_pred_planes,
+                "gt_planes": n_gt_planes_full,
+            },
+        }
+
+    obs_points, obs_labels = gt_points[observed], gt_labels[observed]
+    observed_area = None
+    if gt_plane_area_m2 is not None:  # the observed part of each plane's area, from its share of the samples
+        ids, n_full = np.unique(gt_labels, return_counts=True)
+        n_obs = np.bincount(np.searchsorted(ids, obs_labels), minlength=len(ids))
+        observed_area = {int(k): float(gt_plane_area_m2.get(int(k), 0.0)) * float(a) / float(b)
+                         for k, a, b in zip(ids, n_obs, n_full) if a > 0}
+    per_plane = per_plane_metrics(
+        obs_points, obs_labels, pred_points, pred_labels, observed_area, top_k, max_dist_m,
+        accuracy_gt_points=gt_points, accuracy_gt_labels=gt_labels,
+    )
     return {
         "empty_prediction": bool(empty),
-        "geometry": geometry_metrics(pred_points, gt_points, threshold_m),
+        "gt_set": "observed",
+        "observed_fraction": float(np.mean(observed)),
+        "geometry": geometry,
         "segmentation": segmentation,
-        "per_plane": per_plane_metrics(
-            gt_points, gt_labels, pred_points, pred_labels, gt_plane_area_m2, top_k, max_dist_m
-        ),
+        "per_plane": per_plane,
         "counts": {
             "pred_points": int(len(pred_points)),
-            "gt_points": int(len(gt_points)),
-            "pred_planes": int(len(np.unique(pred_labels))) if not empty else 0,
-            "gt_planes": int(len(np.unique(gt_labels))),
+            "gt_points": int(len(obs_points)),
+            "pred_planes": n_pred_planes,
+            "gt_planes": int(len(np.unique(obs_labels))),
+            "gt_points_full": int(len(gt_points)),
+            "gt_planes_full": n_gt_planes_full,
         },
+        "full_gt": {"geometry": geometry_full, "segmentation": segmentation_full},
+    }
+
+
+def evaluation_settings(
+    density_per_m2: float, voxel_m: float, threshold_m: float, top_k: int, max_dist_m: float, seed: int
+) -> dict:
+    """The ``settings`` block of a result."""
+    return {
+        "density_per_m2": float(density_per_m2), "voxel_m": float(voxel_m), "threshold_m": float(threshold_m),
+        "top_k": int(top_k), "max_dist_m": float(max_dist_m), "seed": int(seed),
     }
 
 
@@ -432,9 +557,6 @@ def evaluate_meshes(
         pred_points, pred_labels, gt_points, gt_labels,
         plane_areas(gt_vertices, gt_faces, gt_face_labels), threshold_m, top_k, max_dist_m,
     )
-    result["settings"] = {
-        "density_per_m2": float(density_per_m2), "voxel_m": float(voxel_m), "threshold_m": float(threshold_m),
-        "top_k": int(top_k), "max_dist_m": float(max_dist_m), "seed": int(seed),
-    }
+    result["settings"] = evaluation_settings(density_per_m2, voxel_m, threshold_m, top_k, max_dist_m, seed)
     return result
 
