@@ -74,6 +74,21 @@ class TrackConfig:
     merge_min_contact_voxels: int = 3
     #: ... and whose union fits one plane with at most this RMS distance, metres
     merge_max_rms_m: float = 0.025
+    #: merge coplanar map planes that do not touch when the gap between them was not seen through
+    #: (hidden by planes in front, none seen behind it): pieces of a floor or wall cut apart by furniture become one plane
+    gap_merge: bool = True
+    #: ... only planes with at least this many support voxels
+    gap_merge_min_voxels: int = 40
+    #: ... whose closest support points are at most this far apart, metres
+    gap_max_m: float = 3.0
+    #: ... looking this far behind the gap for a third plane, metres
+    gap_look_behind_m: float = 2.0
+    #: ... looking this far in front of the gap for an occluding plane, metres
+    gap_look_front_m: float = 1.5
+    #: ... merging when at most this fraction of the gap samples has a plane behind it
+    gap_max_seen_fraction: float = 0.2
+    #: ... and at least this fraction has a plane in front of it or crossing it
+    gap_min_hidden_fraction: float = 0.5
     #: a voxel owned by another plane changes owner only if its new point is this much closer
     #: to the new plane than to the owner's plane, metres
     steal_margin_m: float = 0.01
@@ -154,7 +169,7 @@ class ReconConfig:
     fragment_keyframes: int = 9
     #: finest voxel size, metres
     voxel_size_m: float = 0.04
-    #: depth range of the fragment volume, metres; None = 3.0 for RGB-only backends, 4.5 for depth input
+    #: depth range of the fragment volume, metres; None = 3.0 for RGB-only backends, 5.0 for depth input (a structured-light sensor's working range)
     max_depth_m: float | None = None
     #: TSDF truncation distance, in voxels (the paper's 3 voxels = 12 cm at 4 cm)
     tsdf_truncation_voxels: float = 3.0
@@ -168,7 +183,7 @@ class ReconConfig:
         """The volume's depth range for a backend ('depth', 'mvs' or 'neural')."""
         if self.max_depth_m is not None:
             return float(self.max_depth_m)
-        return 4.5 if backend == "depth" else 3.0
+        return 5.0 if backend == "depth" else 3.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -251,3 +251,34 @@ def test_matches_index_the_input_list():
     pm = PlaneMap(VOXEL, TrackConfig())
     upd = pm.integrate([empty, fragment_from_points(p, f.normal)], 0)
     assert list(upd.matches) == [1] and upd.added == [upd.matches[1]]
+
+
+def _horizontal_patch(x0: float, x1: float, y0: float, y1: float, z: float, rng) -> np.ndarray:
+    """Points (2 cm grid, 3 mm noise) on an up-facing rectangle at height z, metres."""
+    xs, ys = np.meshgrid(np.arange(x0, x1, 0.02), np.arange(y0, y1, 0.02))
+    pts = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, z)], 1)
+    return pts + rng.normal(0, 0.003, pts.shape)
+
+
+def test_coplanar_pieces_merge_across_a_hidden_gap_but_not_across_a_seen_through_one():
+    rng = np.random.default_rng(7)
+    up = np.array([0.0, 0.0, 1.0])
+    # a floor cut in two by a box standing on it: the box top lies in front of the gap -> one floor
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up),
+                  fragment_from_points(_horizontal_patch(0.9, 1.7, 0.0, 1.0, 0.5, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
+    heights = sorted(round(-p.offset / p.normal[2], 2) for p in pm.planes())
+    assert heights == [0.0, 0.5]
+    # two table tops at one height with the floor seen between them -> they stay two planes
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 2.6, 0.0, 1.0, 0.0, rng), up),
+                  fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.75, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.75, rng), up)], 1)
+    heights = sorted(round(-p.offset / p.normal[2], 2) for p in pm.planes())
+    assert heights == [0.0, 0.75, 0.75]
+    # the same gap, never observed (nothing in front, nothing behind): the pieces stay apart
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
+    assert len(pm) == 2

@@ -2,7 +2,9 @@
 
 For every voxel near the zero crossing, the TSDF gradient is taken by central
 differences over the six axis neighbours (found through a sorted-key lookup, no
-Python loop over voxels; one-sided where only one neighbour is usable). The voxel's
+Python loop over voxels; one-sided where only one neighbour is usable, and with a
+truncated neighbour where none is: surfaces seen at grazing angles have a projective
+band thinner than a voxel). The voxel's
 grid point is moved onto the surface by one Newton step along the gradient,
 ``p = x - f(x) grad f / |grad f|^2`` with f the signed distance in metres (exact for
 a planar field, also where the projective TSDF is stretched), and kept when that
@@ -51,7 +53,8 @@ def surface_points(volume: SparseVolume, device: str | torch.device = "cpu", max
     keys = pack_coords(coords)
     keys, order = torch.sort(keys)
     coords, tsdf, weight = coords[order], tsdf[order], weight[order]
-    usable = (weight >= min_weight) & (tsdf.abs() < _TRUNCATED)
+    observed = weight >= min_weight
+    usable = observed & (tsdf.abs() < _TRUNCATED)
 
     # candidates: usable voxels whose own distance is under one voxel (cheap pre-filter)
     sdf_m = tsdf * trunc
@@ -65,6 +68,10 @@ def surface_points(volume: SparseVolume, device: str | torch.device = "cpu", max
     for axis, stride in enumerate(AXIS_STRIDES):
         ip, fp = _lookup(keys, ck + stride)
         im, fm = _lookup(keys, ck - stride)
+        # truncated neighbours (observed, |tsdf| = 1) are a fallback for a one-sided difference: where the
+        # surface is seen at a grazing angle the projective band is thinner than a voxel across it
+        tp = fp & observed[ip] & ~usable[ip]
+        tm = fm & observed[im] & ~usable[im]
         fp = fp & usable[ip]
         fm = fm & usable[im]
         sp, sm = sdf_m[ip], sdf_m[im]
@@ -72,8 +79,10 @@ def surface_points(volume: SparseVolume, device: str | torch.device = "cpu", max
         forward = (sp - f0) / vs
         backward = (f0 - sm) / vs
         g = torch.where(fp & fm, central, torch.where(fp, forward, backward))
+        fallback = ~(fp | fm)
+        g = torch.where(fallback & tp, forward, torch.where(fallback & tm, backward, g))
         grad[:, axis] = g
-        ok &= fp | fm
+        ok &= fp | fm | tp | tm
 
     gnorm2 = (grad * grad).sum(dim=1)
     ok &= gnorm2 > 1e-4

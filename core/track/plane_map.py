@@ -253,6 +253,10 @@ class PlaneMap:
                 x = alias[x]
             return x
 
+        if cfg.gap_merge:
+            alive = {resolve(t) for t in touched} - emptied
+            alias.update(self._merge_across_gaps(sorted(t for t in alive if t in self._records), created))
+
         gone = emptied | set(alias)
         touched_now = {resolve(t) for t in touched | set(alias.values())} - gone
         return MapUpdate(added=sorted(t for t in created - gone),
@@ -365,6 +369,105 @@ class PlaneMap:
             around[around == absorbed.id] = survivor.id
         return alias
 
+    def _merge_across_gaps(self, ids: list[int], created: set[int]) -> dict[int, int]:
+        """Merge coplanar map planes that do not touch when the gap between them was not seen through.
+
+        For each plane touched this fragment and each other map plane with the same facing normal (within
+        ``merge_angle_deg``), offset (``merge_offset_m``) and a joint fit within ``merge_max_rms_m``, the
+        gap is the segment between their closest support points (in the plane). The gap counts as seen
+        through where some third map plane lies behind it (along -normal, up to ``gap_look_behind_m``):
+        the camera saw past the plane there, so the two pieces are separate surfaces (two table tops with
+        the floor seen between them). The gap is hidden where a third plane lies in front of it or crosses
+        it (up to ``gap_look_front_m``: furniture in front of a wall or on the floor). Mostly hidden and
+        hardly seen through: the pieces are one plane. A gap that was simply never observed keeps the
+        pieces apart. Returns absorbed id -> survivor id.
+        """
+        cfg = self.config
+        alias: dict[int, int] = {}
+        if len(self._records) < 2 or not ids:
+            return alias
+        from scipy.spatial import cKDTree
+
+        vs = self.voxel_size_m
+        cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
+        t_behind = np.arange(2.0 * vs, cfg.gap_look_behind_m + 1e-9, vs)
+        t_front = np.arange(0.0, cfg.gap_look_front_m + 1e-9, vs)
+        queue = list(ids)
+        while queue:
+            ia = queue.pop(0)
+            if ia not in self._records:
+                continue
+            ra = self._records[ia]
+            if len(ra.keys) < cfg.gap_merge_min_voxels:
+                continue
+            others = [r for r in self._records.values() if r.id != ia and len(r.keys) >= cfg.gap_merge_min_voxels]
+            if not others:
+                continue
+            on = np.stack([r.normal for r in others])
+            od = np.array([r.offset for r in others])
+            # offsets compared at ra's centroid: distance of ra's centre to the other plane
+            ca = np.average(ra.points, axis=0, weights=ra.counts)
+            gate = (on @ ra.normal >= cos_merge) & (np.abs(on @ ca + od) <= cfg.merge_offset_m)
+            if not gate.any():
+                continue
+            u_axis, v_axis = _plane_axes(ra.normal)
+            uv_a = np.stack([ra.points @ u_axis, ra.points @ v_axis], 1)
+            tree_a = cKDTree(uv_a)
+            best = None
+            for k in np.flatnonzero(gate).tolist():
+                rb = others[k]
+                cb = np.average(rb.points, axis=0, weights=rb.counts)
+                if abs(ra.normal @ cb + ra.offset) > cfg.merge_offset_m:
+                    continue
+                uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
+                dist, near = tree_a.query(uv_b)
+                jb = int(np.argmin(dist))
+                if not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb], t_behind, t_front):
+                    continue
+                pts = np.concatenate([ra.points, rb.points])
+                wts = np.concatenate([ra.counts, rb.counts])
+                ref = ra.normal if len(ra.keys) >= len(rb.keys) else rb.normal
+                n, d = fit_plane(pts, wts, ref, cfg.huber_scale_m, cfg.max_support_distance_m)
+                rms = float(np.sqrt(np.average((pts @ n + d) ** 2, weights=wts)))
+                if rms > cfg.merge_max_rms_m:
+                    continue
+                if best is None or dist[jb] < best[0]:
+                    best = (float(dist[jb]), rb)
+            if best is None:
+                continue
+            survivor, absorbed = self._survivor(ra, best[1], created)
+            self._absorb(survivor, absorbed)
+            alias[absorbed.id] = survivor.id
+            queue.append(survivor.id)          # it may now reach further pieces
+        return alias
+
+    def _gap_hidden(self, ra: _Record, rb: _Record, pa: np.ndarray, pb: np.ndarray, t_behind: np.ndarray,
+                    t_front: np.ndarray) -> bool:
+        """Whether the gap segment pa -> pb (support points of ra and rb) is hidden, not seen through: at
+        least ``gap_min_hidden_fraction`` of its samples have a third map plane in front of them (or
+        crossing them) and at most ``gap_max_seen_fraction`` have one behind them."""
+        cfg = self.config
+        vs = self.voxel_size_m
+        n = ra.normal
+        length = float(np.linalg.norm(pb - pa))
+        if length > cfg.gap_max_m:
+            return False
+        s = np.arange(1.5 * vs, length - 1.5 * vs + 1e-9, vs)
+        if len(s) == 0:
+            s = np.array([0.5 * length])
+        g = pa[None, :] + (s / max(length, 1e-9))[:, None] * (pb - pa)[None, :]
+        g = g - (g @ n + ra.offset)[:, None] * n[None, :]
+
+        def third_along(t: np.ndarray) -> np.ndarray:
+            col = g[:, None, :] + t[None, :, None] * n[None, None, :]          # (S, T, 3)
+            owners = self._grid.owners_around(voxel_coords(col.reshape(-1, 3), vs)).reshape(len(s), -1)
+            return ((owners > 0) & (owners != ra.id) & (owners != rb.id)).any(1)
+
+        seen = third_along(-t_behind)
+        hidden = third_along(t_front)
+        return float(seen.mean()) <= cfg.gap_max_seen_fraction and \
+            float(hidden.mean()) >= cfg.gap_min_hidden_fraction
+
     @staticmethod
     def _survivor(ra: _Record, rb: _Record, created: set[int]) -> tuple[_Record, _Record]:
         """Planes that existed before this fragment keep their ids; then the larger; then the older."""
@@ -382,6 +485,14 @@ class PlaneMap:
         self._grid.assign(unpack(absorbed.keys), survivor.id)
         del self._records[absorbed.id]
         self._refit(survivor.id)
+
+
+def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane with unit ``normal``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(helper, normal)
+    u /= np.linalg.norm(u)
+    return u, np.cross(normal, u)
 
 
 def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list[float],
