@@ -1,0 +1,535 @@
+"""RGB-only depth for the `mvs` geometry backend: plane-sweep multi-view stereo within one fragment.
+
+For every keyframe (the reference) a few neighbouring keyframes with enough baseline are warped onto
+it through families of planes (Collins 1996; Gallup et al. 2007, "Real-time plane-sweeping stereo with
+multiple sweeping directions"):
+  - fronto-parallel planes of the reference camera, sampled uniformly in inverse depth,
+  - horizontal planes z = const of the z-up world (floor, tables, ceiling),
+  - vertical planes along the two dominant wall directions (estimated per fragment from the normals of
+    the fronto-parallel pass, falling back to the world axes).
+The matching cost is 1 - ZNCC over a small window (box filters), aggregated over the neighbours as the
+mean of the best k. Per pixel the best hypothesis over all families is refined with a parabola in
+inverse depth; pixels with weak texture, a high cost or an ambiguous cost curve are dropped, and the
+survivors must agree with the depth maps of their neighbours (multi-view geometric consistency).
+Textureless surfaces therefore come back as holes (depth 0), not as wrong depths.
+
+Units and frames: metres; depth along the camera z axis; poses 4x4 camera-to-world with OpenCV camera
+axes in the z-up world. Pixel (row i, column j) has its centre at image coordinates (j + 0.5, i + 0.5).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import InputError
+from .mvs_sweep import local_std, pixel_rays, projection_terms, refine_argmin, sweep_costs
+
+
+@dataclass
+class MvsConfig:
+    """Settings of the plane-sweep stereo. Units are in the names (m, deg, px; intensities 0-255)."""
+
+    #: width of the internal working images, pixels (height keeps the aspect ratio); 0 = input size
+    working_width_px: int = 160
+    #: nearest depth hypothesis, metres (the farthest is the caller's max_depth_m)
+    min_depth_m: float = 0.3
+    #: most neighbouring keyframes matched against each reference
+    max_neighbours: int = 3
+    #: a neighbour needs at least this camera-centre distance from the reference, metres
+    min_baseline_m: float = 0.04
+    #: baselines up to this distance are preferred (longer is more precise), metres
+    target_baseline_m: float = 0.25
+    #: largest angle between the optical axes of reference and neighbour, degrees
+    max_view_angle_deg: float = 40.0
+    #: a neighbour must see at least this fraction of the reference's view (sampled at 1 m and 2/3 max depth)
+    min_view_overlap: float = 0.3
+    #: fronto-parallel depth hypotheses (uniform in inverse depth)
+    fronto_planes: int = 64
+    #: hypotheses of each dominant-direction family (uniform in inverse plane distance)
+    family_planes: int = 48
+    #: sweep horizontal planes z = const
+    sweep_horizontal: bool = True
+    #: sweep vertical planes along the two dominant wall directions
+    sweep_vertical: bool = True
+    #: a dominant-direction family replaces the fronto-parallel result only if its cost is lower by this
+    family_cost_margin: float = 0.02
+    #: the wall direction (yaw of one wall normal about world z, degrees); None = estimate per fragment
+    wall_yaw_deg: float | None = None
+    #: ZNCC window side, pixels at the working resolution (odd)
+    window_px: int = 5
+    #: views aggregated per pixel: the mean of the best k ZNCCs
+    best_k_views: int = 2
+    #: hypotheses warped at once (memory / speed trade-off)
+    chunk_planes: int = 16
+    #: keep a pixel only if its aggregated cost 1 - ZNCC is at most this
+    max_cost: float = 0.35
+    #: ... and its best cost is at most this fraction of the best cost away from the minimum (uniqueness)
+    max_peak_ratio: float = 0.6
+    #: ... and the intensity standard deviation of the reference window and of the 3x3 pixels around it
+    #: is at least this (0-255 grey levels)
+    min_intensity_std: float = 2.0
+    #: relative depth tolerance of the multi-view geometric consistency check
+    consistency_rel_tol: float = 0.015
+    #: a pixel must agree with at least this many neighbours' depth maps (fewer if it has fewer)
+    min_consistent_views: int = 1
+    #: drop connected valid regions smaller than this many working-resolution pixels
+    min_region_px: int = 12
+
+
+@dataclass
+class MvsResult:
+    """Depth maps plus what the stereo decided on the way (for diagnostics and benchmarks)."""
+
+    #: one float32 (H, W) depth map per keyframe at the input resolution, metres, 0 = invalid
+    depth_maps: list[np.ndarray]
+    #: per keyframe, the indices of the keyframes it was matched against
+    neighbours: list[list[int]]
+    #: yaw of the dominant wall normal used for the vertical sweeps, degrees (None = not swept)
+    wall_yaw_deg: float | None
+    #: True when wall_yaw_deg was estimated from the fragment, False when given or the fallback
+    wall_yaw_estimated: bool
+    #: wall-clock seconds per stage
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
+                        device: str = "cpu", max_depth_m: float = 3.0,
+                        config: MvsConfig | None = None) -> list[np.ndarray]:
+    """Per-keyframe depth from plane-sweep stereo against the other keyframes of the fragment.
+
+    colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
+    poses: 4x4 camera-to-world (OpenCV axes, z-up world, metres). Returns one float32 HxW depth map per
+    keyframe (metres along camera z, 0 = invalid or filtered). A keyframe without a usable neighbour
+    (a single keyframe, no baseline, a non-finite pose) gets an all-zero map."""
+    return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config).depth_maps
+
+
+# ----------------------------------------------------------------------------------------------------------
+# input handling
+
+
+def _validate(colors, Ks, poses) -> tuple[int, int]:
+    if not (len(colors) == len(Ks) == len(poses)):
+        raise InputError(f"mvs: got {len(colors)} images, {len(Ks)} intrinsics and {len(poses)} poses; "
+                         "they must match one to one")
+    size = None
+    for i, (c, K, T) in enumerate(zip(colors, Ks, poses)):
+        c = np.asarray(c)
+        if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8:
+            raise InputError(f"mvs: keyframe {i}: image must be HxWx3 uint8 RGB, got {c.shape} {c.dtype}")
+        if np.asarray(K).shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise InputError(f"mvs: keyframe {i}: intrinsics must be a finite 3x3 matrix")
+        if np.asarray(T).shape != (4, 4):
+            raise InputError(f"mvs: keyframe {i}: pose must be a 4x4 matrix, got {np.asarray(T).shape}")
+        if size is None:
+            size = c.shape[:2]
+        elif c.shape[:2] != size:
+            raise InputError(f"mvs: keyframe {i} is {c.shape[1]}x{c.shape[0]} but keyframe 0 is "
+                             f"{size[1]}x{size[0]}; all keyframes must share one size")
+    return size if size is not None else (0, 0)
+
+
+def _working_size(height: int, width: int, working_width_px: int) -> tuple[int, int]:
+    if working_width_px <= 0 or working_width_px >= width:
+        return height, width
+    return max(8, int(round(height * working_width_px / width))), working_width_px
+
+
+def _gray_float(color: np.ndarray, height: int, width: int) -> np.ndarray:
+    g = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2GRAY)
+    if g.shape != (height, width):
+        g = cv2.resize(g, (width, height), interpolation=cv2.INTER_AREA)
+    return g.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# neighbour selection (numpy; tiny)
+
+
+def select_neighbours(Ks: list[np.ndarray], poses: list[np.ndarray], image_size_hw: tuple[int, int],
+                      max_depth_m: float, config: MvsConfig) -> list[list[int]]:
+    """For each keyframe, up to config.max_neighbours other keyframes with baseline and view overlap.
+
+    Score = overlap fraction * min(baseline / target_baseline_m, 1), best first."""
+    n = len(poses)
+    H, W = image_size_hw
+    ok_pose = [bool(np.all(np.isfinite(T))) for T in poses]
+    gv, gu = np.meshgrid(np.linspace(0.1, 0.9, 6) * H, np.linspace(0.1, 0.9, 8) * W, indexing="ij")
+    pix = np.stack([gu.ravel(), gv.ravel(), np.ones(gu.size)])
+    out: list[list[int]] = []
+    for r in range(n):
+        if not ok_pose[r]:
+            out.append([])
+            continue
+        rays = np.linalg.inv(Ks[r]) @ pix
+        pts_cam = np.concatenate([rays * d for d in (1.0, max(1.0, 2.0 * max_depth_m / 3.0))], axis=1)
+        pts_w = poses[r][:3, :3] @ pts_cam + poses[r][:3, 3:4]
+        cands = []
+        for s in range(n):
+            if s == r or not ok_pose[s]:
+                continue
+            baseline = float(np.linalg.norm(poses[s][:3, 3] - poses[r][:3, 3]))
+            cosang = float(np.clip(poses[s][:3, 2] @ poses[r][:3, 2], -1.0, 1.0))
+            if baseline < config.min_baseline_m or math.degrees(math.acos(cosang)) > config.max_view_angle_deg:
+                continue
+            Rs, ts = poses[s][:3, :3], poses[s][:3, 3:4]
+            p = Ks[s] @ (Rs.T @ (pts_w - ts))
+            z = p[2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u, v = p[0] / z, p[1] / z
+            inside = (z > 1e-6) & (u >= 0) & (u <= W) & (v >= 0) & (v <= H)
+            overlap = float(inside.mean())
+            if overlap < config.min_view_overlap:
+                continue
+            cands.append((overlap * min(baseline / config.target_baseline_m, 1.0), s))
+        cands.sort(key=lambda t: -t[0])
+        out.append([s for _, s in cands[: config.max_neighbours]])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# sweep families
+
+
+@dataclass
+class _Family:
+    """Planes at inverse distances inv_m (D,) from the reference camera; hypothesis z-depth at pixel p is
+    1 / (inv_m * scale(p)). scale = 1 for fronto-parallel planes, |n . ray| for planes of normal n."""
+
+    inv_m: torch.Tensor
+    scale: torch.Tensor  # (P,)
+    fronto: bool
+
+
+def _family(scale: torch.Tensor, n_planes: int, min_depth_m: float, max_depth_m: float,
+            fronto: bool = False) -> _Family:
+    inv = torch.linspace(1.0 / max_depth_m, 1.0 / min_depth_m, n_planes, device=scale.device, dtype=scale.dtype)
+    return _Family(inv, scale, fronto)
+
+
+def _family_depths(fam: _Family, min_depth_m: float, max_depth_m: float):
+    s = fam.scale.clamp_min(1e-6)
+    depth = 1.0 / (fam.inv_m[:, None] * s[None])  # (D, P)
+    ok = (depth >= min_depth_m) & (depth <= max_depth_m)
+    depth = torch.where(ok, depth, torch.full_like(depth, max_depth_m))
+    return depth, ok
+
+
+def _depth_from_index(fam: _Family, index: torch.Tensor) -> torch.Tensor:
+    """z-depth (..., P) at fractional hypothesis index (..., P)."""
+    step = (fam.inv_m[-1] - fam.inv_m[0]) / max(1, fam.inv_m.numel() - 1)
+    inv = fam.inv_m[0] + index * step
+    return 1.0 / (inv * fam.scale.clamp_min(1e-6)).clamp_min(1e-9)
+
+
+@dataclass
+class _Best:
+    """Per-pixel best hypothesis of one reference over the families swept so far (all (P,))."""
+
+    depth: torch.Tensor
+    cost: torch.Tensor
+    second: torch.Tensor
+    border: torch.Tensor
+
+
+def _sweep_family(fam: _Family, ref: dict, srcs: dict, cfg: MvsConfig, min_d: float, max_d: float) -> _Best:
+    depths, ok = _family_depths(fam, min_d, max_d)
+    if fam.fronto:
+        depths, ok = depths[:, :1], None  # fronto-parallel: one depth per plane
+    costs = sweep_costs(ref["gray"], srcs["gray"], srcs["a"], srcs["b"], depths, ok,
+                        window_px=cfg.window_px, best_k=cfg.best_k_views, chunk=cfg.chunk_planes)
+    index, fitted, second, border, idx = refine_argmin(costs)
+    P = index.numel()
+    return _Best(_depth_from_index(fam, index.reshape(P)), fitted.reshape(P), second.reshape(P),
+                 border.reshape(P))
+
+
+def _merge(a: _Best | None, b: _Best, margin: float = 0.0) -> _Best:
+    """Per pixel the better of two sweeps; b must beat a's cost by `margin` to win."""
+    if a is None:
+        return b
+    # a minimum at the end of its valid range is unreliable and never wins over a proper one
+    take = ((b.cost < a.cost - margin) & ~b.border) | (a.border & ~b.border) | (a.border & (b.cost < a.cost))
+    return _Best(*(torch.where(take, getattr(b, f), getattr(a, f)) for f in ("depth", "cost", "second", "border")))
+
+
+def _photometric_filter(best: _Best, ref_std: torch.Tensor, cfg: MvsConfig, min_d: float, max_d: float):
+    good = ((best.cost <= cfg.max_cost) & (best.cost <= cfg.max_peak_ratio * best.second) & ~best.border
+            & (ref_std.reshape(-1) >= cfg.min_intensity_std) & (best.depth >= min_d) & (best.depth <= max_d))
+    return torch.where(good, best.depth, torch.zeros_like(best.depth))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# dominant wall direction
+
+
+def _world_points(depth: torch.Tensor, rays: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    return (pose[:3, :3] @ (rays * depth[None])) + pose[:3, 3:4]  # (3, P)
+
+
+def estimate_wall_yaw_deg(depths: list[torch.Tensor], rays: list[torch.Tensor], poses: list[torch.Tensor],
+                          height: int, width: int, step_px: int = 3) -> tuple[float | None, int]:
+    """Yaw (degrees, in [0, 90)) of the dominant vertical-surface normal, from depth-map normals.
+
+    Normals come from finite differences over +-step_px; those within 25 degrees of horizontal vote, folded
+    modulo 90 degrees (walls meet at right angles), in a circularly smoothed 1-degree histogram.
+    Returns (yaw or None when fewer than 200 normals voted, number of votes)."""
+    yaws = []
+    s = step_px
+    for d, ray, T in zip(depths, rays, poses):
+        X = _world_points(d, ray, T).T.reshape(height, width, 3)
+        valid = (d > 0).reshape(height, width)
+        dx = X[s:-s, 2 * s:] - X[s:-s, : -2 * s]
+        dy = X[2 * s:, s:-s] - X[: -2 * s, s:-s]
+        ok = valid[s:-s, 2 * s:] & valid[s:-s, : -2 * s] & valid[2 * s:, s:-s] & valid[: -2 * s, s:-s]
+        ok &= valid[s:-s, s:-s]
+        n = torch.linalg.cross(dx, dy, dim=-1)
+        norm = n.norm(dim=-1)
+        ok &= norm > 1e-9
+        n = n / norm.clamp_min(1e-12)[..., None]
+        # reject normals across depth discontinuities: differences far longer than the local pixel footprint
+        zc = d.reshape(height, width)[s:-s, s:-s]
+        ok &= (dx.norm(dim=-1) < 0.2 * zc * s) & (dy.norm(dim=-1) < 0.2 * zc * s)
+        ok &= n[..., 2].abs() < math.sin(math.radians(25.0))
+        nn = n[ok]
+        if nn.numel():
+            yaws.append(torch.atan2(nn[:, 1], nn[:, 0]))
+    if not yaws:
+        return None, 0
+    yaw = torch.cat(yaws).cpu().numpy()
+    if yaw.size < 200:
+        return None, int(yaw.size)
+    folded = np.degrees(yaw) % 90.0
+    hist = np.bincount(np.floor(folded).astype(int) % 90, minlength=90).astype(float)
+    kernel = np.exp(-0.5 * (np.arange(-6, 7) / 2.5) ** 2)
+    smooth = np.array([np.dot(kernel, np.take(hist, np.arange(i - 6, i + 7), mode="wrap")) for i in range(90)])
+    peak = int(np.argmax(smooth))
+    # refine: circular mean of the votes within +-8 degrees of the peak
+    diff = (folded - (peak + 0.5) + 45.0) % 90.0 - 45.0
+    near = np.abs(diff) < 8.0
+    refined = (peak + 0.5 + float(np.mean(diff[near]))) % 90.0 if near.any() else peak + 0.5
+    return float(refined), int(yaw.size)
+
+
+def refine_wall_yaw_deg(points_w: torch.Tensor, yaw_deg: float, search_deg: float = 6.0, step_deg: float = 0.25,
+                        bin_m: float = 0.02, max_points: int = 20000) -> float:
+    """Refine a wall yaw with the point cloud itself: walls are planes, so when the axes are aligned with
+    them the histograms of the horizontal coordinates along the two axes are sharpest (sum of squared
+    bin counts). Normal-based estimates are biased towards the viewing direction by fronto-parallel
+    stereo; this one is not. points_w: (3, N) world points, metres. Returns degrees in [0, 90)."""
+    if points_w.shape[1] < 200:
+        return yaw_deg
+    if points_w.shape[1] > max_points:  # an even subsample is plenty for histograms of 2 cm bins
+        points_w = points_w[:, torch.linspace(0, points_w.shape[1] - 1, max_points, device=points_w.device).long()]
+    cand = torch.arange(-search_deg, search_deg + 1e-9, step_deg, device=points_w.device, dtype=points_w.dtype)
+    th = torch.deg2rad(cand + yaw_deg)
+    xy = points_w[:2] - points_w[:2].mean(1, keepdim=True)
+    c, s = torch.cos(th)[:, None], torch.sin(th)[:, None]
+    coords = torch.stack([c * xy[0] + s * xy[1], -s * xy[0] + c * xy[1]])  # (2, C, N)
+    idx = torch.floor(coords / bin_m).long()
+    idx = idx - idx.amin(-1, keepdim=True)
+    n_bins = int(idx.max()) + 1
+    groups = torch.arange(2 * len(cand), device=idx.device).reshape(2, len(cand), 1)
+    hist = torch.bincount((groups * n_bins + idx).reshape(-1), minlength=2 * len(cand) * n_bins)
+    hist = hist.reshape(2, len(cand), n_bins).to(points_w.dtype)
+    score = (hist * hist).sum(-1).sum(0)
+    best = float(cand[int(torch.argmax(score))]) + yaw_deg
+    return best % 90.0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# geometric consistency and output
+
+
+def _sample_depth(depth_hw: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Depth map (H, W) at continuous pixel coords (P,): bilinear where all four taps are valid, else nearest."""
+    H, W = depth_hw.shape
+    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1).reshape(1, 1, -1, 2)
+    valid = (depth_hw > 0).to(depth_hw.dtype)
+    stack = torch.stack([depth_hw, valid])[None]
+    bil = F.grid_sample(stack, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, :, 0]
+    near = F.grid_sample(depth_hw[None, None], grid, mode="nearest", padding_mode="zeros",
+                         align_corners=False)[0, 0, 0]
+    full = bil[1] > 0.999
+    return torch.where(full, bil[0] / bil[1].clamp_min(1e-6), near)
+
+
+def geometric_consistency(depths: list[torch.Tensor], Ks: list[torch.Tensor], poses: list[torch.Tensor],
+                          rays: list[torch.Tensor], neighbours: list[list[int]], height: int, width: int,
+                          rel_tol: float, min_views: int) -> list[torch.Tensor]:
+    """Keep ref pixels whose 3D point, seen from a neighbour, lies within rel_tol (relative) of the
+    neighbour's own depth estimate, for at least min(min_views, #neighbours) neighbours."""
+    out = []
+    for r, d in enumerate(depths):
+        nbrs = neighbours[r]
+        if not nbrs:
+            out.append(torch.zeros_like(d))
+            continue
+        X = _world_points(d, rays[r], poses[r])
+        agree = torch.zeros_like(d, dtype=torch.int32)
+        for s in nbrs:
+            Rs, ts = poses[s][:3, :3], poses[s][:3, 3:4]
+            Xs = Rs.T @ (X - ts)
+            z = Xs[2]
+            p = Ks[s] @ Xs
+            zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+            u, v = p[0] / zs, p[1] / zs
+            inside = (z > 1e-6) & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+            ds = _sample_depth(depths[s].reshape(height, width), u.clamp(0, width), v.clamp(0, height))
+            ok = inside & (ds > 0) & ((z - ds).abs() <= rel_tol * ds)
+            agree += ok.to(torch.int32)
+        need = max(1, min(min_views, len(nbrs)))
+        out.append(torch.where((agree >= need) & (d > 0), d, torch.zeros_like(d)))
+    return out
+
+
+def _remove_small_regions(depth_hw: np.ndarray, min_region_px: int, rel_step: float = 0.05) -> np.ndarray:
+    """Zero valid regions (4-connected, depth steps under rel_step) smaller than min_region_px."""
+    if min_region_px <= 1:
+        return depth_hw
+    valid = depth_hw > 0
+    if not valid.any():
+        return depth_hw
+    # break connections across depth jumps by marking jump edges invalid in a doubled grid would be exact;
+    # connected components on the valid mask is enough at this scale
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(valid.astype(np.uint8), connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] < min_region_px
+    small[0] = False
+    out = depth_hw.copy()
+    out[small[labels]] = 0
+    return out
+
+
+def upsample_depth(depth_hw: torch.Tensor, height: int, width: int, rel_tol: float = 0.03) -> torch.Tensor:
+    """Working-resolution depth (h, w) -> (height, width): bilinear where the four taps are valid and agree
+    within rel_tol, nearest elsewhere (0 stays invalid)."""
+    h, w = depth_hw.shape
+    if (h, w) == (height, width):
+        return depth_hw
+    d = depth_hw[None, None]
+    valid = (d > 0).to(d.dtype)
+    bil_d = F.interpolate(d * valid, size=(height, width), mode="bilinear", align_corners=False)
+    bil_v = F.interpolate(valid, size=(height, width), mode="bilinear", align_corners=False)
+    near = F.interpolate(d, size=(height, width), mode="nearest-exact")
+    bil = bil_d / bil_v.clamp_min(1e-6)
+    ok = (bil_v > 0.999) & ((bil - near).abs() <= rel_tol * near)
+    return torch.where(ok, bil, near)[0, 0]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the driver
+
+
+def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *, device: str = "cpu",
+            max_depth_m: float = 3.0, config: MvsConfig | None = None) -> MvsResult:
+    """estimate_depth_maps plus diagnostics (neighbours, wall yaw, per-stage timings)."""
+    cfg = config or MvsConfig()
+    t_start = time.perf_counter()
+    H0, W0 = _validate(colors, Ks, poses)
+    n = len(colors)
+    zeros = [np.zeros((H0, W0), np.float32) for _ in range(n)]
+    if n == 0:
+        return MvsResult([], [], None, False, {})
+    if not (max_depth_m > cfg.min_depth_m):
+        raise InputError(f"mvs: max_depth_m ({max_depth_m}) must exceed min_depth_m ({cfg.min_depth_m})")
+    Ks_in = [np.asarray(K, np.float64) for K in Ks]
+    poses_in = [np.asarray(T, np.float64) for T in poses]
+    h, w = _working_size(H0, W0, cfg.working_width_px)
+    scale = np.diag([w / W0, h / H0, 1.0])
+    Ks_w = [scale @ K for K in Ks_in]
+    neighbours = select_neighbours(Ks_w, poses_in, (h, w), max_depth_m, cfg)
+    if not any(neighbours):
+        return MvsResult(zeros, neighbours, None, False, {"total": time.perf_counter() - t_start})
+
+    dev = torch.device(device)
+    dt = torch.float32
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    used = sorted({i for r, nb in enumerate(neighbours) if nb for i in [r, *nb]})
+    gray = {i: torch.from_numpy(_gray_float(colors[i], h, w)).to(dev) for i in used}
+    # texture must also be present right at the pixel (3x3), not only somewhere in its window: this
+    # limits "edge fattening" of textured foreground into textureless background to about one pixel
+    std = {i: torch.minimum(local_std(gray[i], cfg.window_px), local_std(gray[i], 3)) for i in used}
+    Kt = [torch.tensor(K, dtype=dt, device=dev) for K in Ks_w]
+    Tt = [torch.tensor(T if np.all(np.isfinite(T)) else np.eye(4), dtype=dt, device=dev) for T in poses_in]
+    rays = [pixel_rays(K, h, w) for K in Kt]
+    refs = [r for r in range(n) if neighbours[r]]
+    srcs = {}
+    for r in refs:
+        nb = neighbours[r]
+        ab = [projection_terms(Kt[s], torch.linalg.inv(Tt[s]) @ Tt[r], rays[r]) for s in nb]
+        srcs[r] = {"gray": torch.stack([gray[s] for s in nb])[:, None],
+                   "a": torch.stack([a for a, _ in ab]), "b": torch.stack([b for _, b in ab])}
+    timings["prepare"] = time.perf_counter() - t0
+    min_d, max_d = float(cfg.min_depth_m), float(max_depth_m)
+
+    # pass 1: fronto-parallel planes
+    t0 = time.perf_counter()
+    best: dict[int, _Best] = {}
+    ones = torch.ones(h * w, device=dev, dtype=dt)
+    for r in refs:
+        ref = {"gray": gray[r]}
+        best[r] = _sweep_family(_family(ones, cfg.fronto_planes, min_d, max_d, fronto=True), ref, srcs[r], cfg, min_d, max_d)
+    timings["sweep_fronto"] = time.perf_counter() - t0
+
+    # dominant wall direction
+    t0 = time.perf_counter()
+    yaw_deg, yaw_estimated = cfg.wall_yaw_deg, False
+    if cfg.sweep_vertical and yaw_deg is None:
+        fronto = [_photometric_filter(best[r], std[r], cfg, min_d, max_d) for r in refs]
+        yaw_deg, _ = estimate_wall_yaw_deg(fronto, [rays[r] for r in refs], [Tt[r] for r in refs], h, w)
+        yaw_estimated = yaw_deg is not None
+        if yaw_estimated:
+            pts = torch.cat([_world_points(d, rays[r], Tt[r])[:, d > 0] for d, r in zip(fronto, refs)], 1)
+            yaw_deg = refine_wall_yaw_deg(pts, yaw_deg)
+        if yaw_deg is None:
+            yaw_deg = 0.0  # fall back to the world axes
+    if not cfg.sweep_vertical:
+        yaw_deg = None
+    timings["wall_direction"] = time.perf_counter() - t0
+
+    # pass 2: horizontal and vertical plane families
+    t0 = time.perf_counter()
+    normals_w = []
+    if cfg.sweep_horizontal:
+        normals_w.append((0.0, 0.0, 1.0))
+    if yaw_deg is not None:
+        a = math.radians(yaw_deg)
+        normals_w += [(math.cos(a), math.sin(a), 0.0), (-math.sin(a), math.cos(a), 0.0)]
+    for r in refs:
+        ref = {"gray": gray[r]}
+        fams = None
+        for nw in normals_w:
+            n_cam = Tt[r][:3, :3].T @ torch.tensor(nw, dtype=dt, device=dev)
+            scale_p = (n_cam @ rays[r]).abs()
+            fam = _family(scale_p, cfg.family_planes, min_d, max_d)
+            fams = _merge(fams, _sweep_family(fam, ref, srcs[r], cfg, min_d, max_d))
+        if fams is not None:
+            best[r] = _merge(best[r], fams, cfg.family_cost_margin)
+    timings["sweep_families"] = time.perf_counter() - t0
+
+    # filtering
+    t0 = time.perf_counter()
+    raw = [torch.zeros(h * w, device=dev, dtype=dt) for _ in range(n)]
+    for r in refs:
+        raw[r] = _photometric_filter(best[r], std[r], cfg, min_d, max_d)
+    consistent = geometric_consistency(raw, Kt, Tt, rays, neighbours, h, w, cfg.consistency_rel_tol,
+                                       cfg.min_consistent_views)
+    out = []
+    for r in range(n):
+        if not neighbours[r]:
+            out.append(zeros[r])
+            continue
+        d = consistent[r].reshape(h, w)
+        d = torch.from_numpy(_remove_small_regions(d.cpu().numpy(), cfg.min_region_px)).to(dev)
+        out.append(upsample_depth(d, H0, W0).cpu().numpy().astype(np.float32))
+    timings["filter"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    return MvsResult(out, neighbours, yaw_deg, yaw_estimated, timings)

@@ -1,0 +1,234 @@
+"""Plane-sweep MVS backend (core/geometry/mvs.py) against exact depth from the analytic renderer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from planarrecon_blender.core.errors import InputError
+from planarrecon_blender.core.geometry import mvs
+from planarrecon_blender.core.geometry import mvs_sweep as sweep
+from planarrecon_blender.core.geometry.mvs import MvsConfig, estimate_depth_maps, run_mvs
+from tests.scenes import intrinsics, look_at, render, room_scene
+
+WIDTH, HEIGHT = 320, 240  # input size; the stereo works at 160x120 internally
+N_KEYFRAMES = 5
+
+
+def line_poses(n: int = N_KEYFRAMES, step_m: float = 0.15) -> list[np.ndarray]:
+    """A camera walking sideways 15 cm per keyframe at 1.4 m, looking down at the back wall, floor and table."""
+    return [look_at(np.array([1.2 + step_m * i, 0.8 + 0.03 * i, 1.4]),
+                    np.array([2.2 + step_m * i, 3.0, 0.05 * np.sin(i)])) for i in range(n)]
+
+
+def render_keyframes(quads, poses):
+    K = intrinsics(WIDTH, HEIGHT)
+    out = [render(quads, K, T, WIDTH, HEIGHT) for T in poses]
+    return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out], K
+
+
+def yaw_transform(deg: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def depth_errors(pred: list[np.ndarray], gt: list[np.ndarray], mask: list[np.ndarray] | None = None):
+    """(fraction of GT pixels (within mask) with a depth, relative errors of those)."""
+    n_valid, n_all, rel = 0, 0, []
+    for i, (d, g) in enumerate(zip(pred, gt)):
+        m = g > 0 if mask is None else (g > 0) & mask[i]
+        v = m & (d > 0)
+        n_all += int(m.sum())
+        n_valid += int(v.sum())
+        rel.append(np.abs(d[v] - g[v]) / g[v])
+    return n_valid / max(1, n_all), np.concatenate(rel)
+
+
+@pytest.fixture(scope="module")
+def textured_room():
+    quads = room_scene(seed=0)
+    poses = line_poses()
+    colors, depths, ids, K = render_keyframes(quads, poses)
+    result = run_mvs(colors, [K] * len(poses), poses)
+    return dict(quads=quads, poses=poses, colors=colors, depths=depths, ids=ids, K=K, result=result)
+
+
+@pytest.mark.slow
+def test_textured_room_depth_is_dense_and_accurate(textured_room):
+    res, gt = textured_room["result"], textured_room["depths"]
+    assert len(res.depth_maps) == N_KEYFRAMES
+    for d in res.depth_maps:
+        assert d.shape == (HEIGHT, WIDTH) and d.dtype == np.float32
+        assert np.all(np.isfinite(d)) and d.min() >= 0 and d.max() <= 3.0 + 1e-4
+    valid, rel = depth_errors(res.depth_maps, gt)
+    # measured on this scene: about 63% valid, median 0.55%, 99.6% within 5%
+    assert valid > 0.5
+    assert np.median(rel) < 0.01
+    assert np.mean(rel < 0.02) > 0.9
+    assert np.mean(rel < 0.05) > 0.98
+    assert np.all([(d > 0).mean() > 0.3 for d in res.depth_maps])  # every keyframe, not only the middle
+
+
+@pytest.mark.slow
+def test_floor_and_walls_are_recovered(textured_room):
+    """The floor seen at a slant and the walls, not only the fronto-parallel parts."""
+    quads, res, gt, ids = textured_room["quads"], textured_room["result"], textured_room["depths"], textured_room["ids"]
+    floor_id = [q.plane_id for q in quads[:6] if q.normal[2] > 0.9]
+    wall_ids = [q.plane_id for q in quads[:6] if abs(q.normal[2]) < 0.1]
+    for plane_ids in (floor_id, wall_ids):
+        valid, rel = depth_errors(res.depth_maps, gt, [np.isin(i, plane_ids) for i in ids])
+        assert valid > 0.4
+        assert np.mean(rel < 0.05) > 0.97
+
+
+@pytest.mark.slow
+def test_textureless_walls_become_holes_not_wrong_depths():
+    quads = room_scene(seed=0, textureless_walls=True)
+    poses = line_poses()
+    colors, depths, ids, K = render_keyframes(quads, poses)
+    maps = estimate_depth_maps(colors, [K] * len(poses), poses)
+    walls = [q.plane_id for q in quads[:6] if abs(q.normal[2]) < 0.1]
+    wall_valid, _ = depth_errors(maps, depths, [np.isin(i, walls) for i in ids])
+    textured_valid, _ = depth_errors(maps, depths, [~np.isin(i, walls) for i in ids])
+    _, rel = depth_errors(maps, depths)
+    assert wall_valid < 0.03  # measured about 1%, a rim next to the textured table (edge fattening)
+    assert textured_valid > 0.4  # floor and table still come back
+    assert np.mean(rel < 0.05) > 0.93  # what is kept is right
+    assert np.median(rel) < 0.01
+
+
+@pytest.mark.slow
+def test_wall_direction_is_found_in_a_rotated_world(textured_room):
+    """The same images with the world turned 25 degrees about z: the wall yaw follows, quality stays."""
+    T = yaw_transform(25.0)
+    poses = [T @ P for P in textured_room["poses"]]
+    res = run_mvs(textured_room["colors"], [textured_room["K"]] * N_KEYFRAMES, poses)
+    assert res.wall_yaw_estimated
+    assert abs((res.wall_yaw_deg - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
+    base = textured_room["result"]
+    assert abs((base.wall_yaw_deg + 45.0) % 90.0 - 45.0) < 1.0
+    valid, rel = depth_errors(res.depth_maps, textured_room["depths"])
+    valid0, _ = depth_errors(base.depth_maps, textured_room["depths"])
+    assert valid > 0.9 * valid0
+    assert np.mean(rel < 0.05) > 0.98
+
+
+def test_degenerate_inputs_return_zero_maps():
+    K = intrinsics(64, 48)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    pose = look_at(np.array([1.0, 1.0, 1.4]), np.array([2.0, 3.0, 1.0]))
+    assert estimate_depth_maps([], [], []) == []
+    one = estimate_depth_maps([img], [K], [pose])
+    assert len(one) == 1 and one[0].shape == (48, 64) and one[0].dtype == np.float32 and not one[0].any()
+    same = estimate_depth_maps([img, img.copy(), img.copy()], [K] * 3, [pose] * 3)  # no baseline
+    assert len(same) == 3 and all(d.shape == (48, 64) and not d.any() for d in same)
+    turned = pose.copy()
+    turned[:3, :3] = pose[:3, :3] @ look_at(np.zeros(3), np.array([0.2, 0.0, 1.0]), up=(0, -1, 0))[:3, :3]
+    assert not any(d.any() for d in estimate_depth_maps([img, img], [K, K], [pose, turned]))  # pure rotation
+    lost = pose.copy()
+    lost[0, 3] = np.nan
+    assert not any(d.any() for d in estimate_depth_maps([img, img], [K, K], [pose, lost]))
+
+
+def test_bad_input_raises_input_error():
+    K = intrinsics(64, 48)
+    img = np.zeros((48, 64, 3), np.uint8)
+    pose = np.eye(4)
+    with pytest.raises(InputError, match="match"):
+        estimate_depth_maps([img, img], [K], [pose, pose])
+    with pytest.raises(InputError, match="uint8"):
+        estimate_depth_maps([img.astype(np.float32)], [K], [pose])
+    with pytest.raises(InputError, match="size"):
+        estimate_depth_maps([img, np.zeros((40, 64, 3), np.uint8)], [K, K], [pose, pose])
+    with pytest.raises(InputError, match="4x4"):
+        estimate_depth_maps([img], [K], [np.eye(3)])
+
+
+def test_neighbours_need_baseline_and_overlap():
+    K = intrinsics(160, 120)
+    poses = [look_at(np.array([1.0 + 0.1 * i, 1.0, 1.4]), np.array([1.0 + 0.1 * i, 3.0, 1.0])) for i in range(4)]
+    poses.append(look_at(np.array([1.0, 1.0, 1.4]), np.array([1.0, -1.0, 1.0])))  # looks the other way
+    poses.append(poses[0].copy())  # same place as keyframe 0
+    nb = mvs.select_neighbours([K] * 6, poses, (120, 160), 3.0, MvsConfig(max_neighbours=3))
+    assert 4 not in nb[0] and 5 not in nb[0] and 0 not in nb[5] and nb[4] == []
+    assert nb[0] == [3, 2, 1]  # longest baselines first, up to the target
+    assert nb[1][0] == 3 and set(nb[1]) <= {0, 2, 3, 5} and set(nb[5]) == {1, 2, 3}
+
+
+def test_box_mean_cpu_and_generic_paths_agree():
+    x = torch.rand(3, 4, 20, 30) * 255
+    fast = sweep.box_mean(x, 5)
+    generic = sweep.box_mean(x.double(), 5).float()  # float64 takes the avg_pool2d path (as on CUDA)
+    assert torch.allclose(fast[..., 2:-2, 2:-2], generic[..., 2:-2, 2:-2], atol=1e-3)
+    strided = x.permute(1, 0, 2, 3)[1]  # non-contiguous view
+    assert torch.allclose(sweep.box_mean(strided, 5), sweep.box_mean(strided.contiguous(), 5))
+
+
+def test_parabola_refinement_finds_the_vertex():
+    true_index = torch.tensor([[3.3, 6.75], [1.5, 4.0]])
+    hyp = torch.arange(10.0)[:, None, None]
+    costs = 0.05 * (hyp - true_index[None]) ** 2 + 0.1
+    index, fitted, second, border, _ = sweep.refine_argmin(costs)
+    assert torch.allclose(index, true_index, atol=1e-4)
+    assert torch.allclose(fitted, torch.full_like(fitted, 0.1), atol=1e-5)
+    assert not border.any() and (second > fitted).all()
+
+
+def test_plane_sweep_recovers_a_fronto_parallel_plane():
+    """Sweep primitives alone: a textured plane at 1.7 m seen by a shifted camera."""
+    rng = np.random.default_rng(3)
+    H, W = 60, 80
+    K = torch.tensor(intrinsics(W, H), dtype=torch.float32)
+    tex = torch.from_numpy(rng.uniform(0, 255, (H // 4, W // 4)).astype(np.float32))
+    ref = torch.nn.functional.interpolate(tex[None, None], size=(H, W), mode="bicubic", align_corners=False)[0, 0]
+    src_from_ref = torch.eye(4)
+    src_from_ref[0, 3] = -0.3  # the neighbour is 30 cm to the right
+    # the neighbour's image of the plane z = 1.7: shift by disparity f * b / z
+    disp = float(K[0, 0]) * 0.3 / 1.7
+    grid_x = (torch.arange(W) + 0.5 + disp) / W * 2 - 1
+    grid_y = (torch.arange(H) + 0.5) / H * 2 - 1
+    gy, gx = torch.meshgrid(grid_y, grid_x, indexing="ij")
+    src = torch.nn.functional.grid_sample(ref[None, None], torch.stack([gx, gy], -1)[None], align_corners=False,
+                                          padding_mode="border")
+    rays = sweep.pixel_rays(K, H, W)
+    a, b = sweep.projection_terms(K, src_from_ref, rays)
+    depths = (1.0 / torch.linspace(1 / 3.0, 1 / 0.5, 64))[:, None]
+    costs = sweep.sweep_costs(ref, src, a[None], b[None], depths, None, window_px=5, best_k=1, chunk=16)
+    index, _, _, _, _ = sweep.refine_argmin(costs)
+    inv = 1 / 3.0 + index * (1 / 0.5 - 1 / 3.0) / 63
+    rel = (1.0 / inv[5:-5, 20:-5] - 1.7).abs() / 1.7  # where the neighbour sees the plane
+    assert torch.median(rel) < 0.005
+    assert (rel < 0.02).float().mean() > 0.95
+
+
+def test_geometric_consistency_drops_disagreeing_pixels(textured_room):
+    """Exact depth maps agree with each other; a block pushed 8% back in one map is removed there only."""
+    h, w = HEIGHT // 2, WIDTH // 2
+    K = intrinsics(w, h)
+    Kw = torch.tensor(K, dtype=torch.float32)
+    gt = [torch.from_numpy(render(textured_room["quads"], K, P, w, h)[1]).reshape(-1)
+          for P in textured_room["poses"][:3]]
+    bad = gt[1].reshape(h, w).clone()
+    bad[40:60, 60:90] *= 1.08
+    depths = [gt[0], bad.reshape(-1), gt[2]]
+    poses = [torch.tensor(P, dtype=torch.float32) for P in textured_room["poses"][:3]]
+    rays = [sweep.pixel_rays(Kw, h, w)] * 3
+    out = mvs.geometric_consistency(depths, [Kw] * 3, poses, rays, [[1, 2], [0, 2], [0, 1]], h, w, 0.015, 1)
+    kept = (out[1] > 0).reshape(h, w)
+    assert not kept[40:60, 60:90].any()
+    assert kept[:, :50].float().mean() > 0.8  # the rest of the map survives where a neighbour sees it
+
+
+def test_upsampling_keeps_holes_and_edges():
+    d = torch.zeros(6, 8)
+    d[:, :4] = 1.0
+    d[:, 4:6] = 2.0  # a depth edge next to a hole (columns 6, 7)
+    up = mvs.upsample_depth(d, 24, 32)
+    assert up.shape == (24, 32)
+    vals = set(np.unique(up.numpy()).round(6).tolist())
+    assert vals <= {0.0, 1.0, 2.0}  # nothing interpolated across the edge or into the hole
+    assert (up[:, 24:] == 0).all() and (up[:, :14] == 1.0).all()
