@@ -20,6 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", default="1001,1002,1003", help="comma-separated synth seeds (held out from tuning)")
     parser.add_argument("--frames", type=int, default=120, help="frames per synth scene")
     parser.add_argument("--size", default="640x480", help="synth image size WxH")
+    parser.add_argument("--synth-engine", default="cycles", choices=["cycles", "workbench", "preview"],
+                        help="colour renderer of the generated scenes (depth and GT are exact with every engine)")
     parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
     parser.add_argument("--no-peers", action="store_true", help="skip the Open3D peers")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -39,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for seed in seeds:
         print(f"scene seed {seed}", flush=True)
-        scene = runner.ensure_scene(scenes_dir, seed, args.frames, args.size, work)
+        scene = runner.ensure_scene(scenes_dir, seed, args.frames, args.size, work, args.synth_engine)
         for backend in backends:
             row = runner.reconstruct_row(scene, work, backend, args.device, [])
             rows.append(row)
