@@ -86,7 +86,7 @@ def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extr
     out = out_root / scene.name / backend
     out.mkdir(parents=True, exist_ok=True)
     cmd = CLI + ["reconstruct", str(scene), "--out", str(out), "--geometry", backend, "--device", device,
-                 "--quiet", "--save-surface"] + extra
+                 "--quiet", "--save-surface", "--texture-report"] + extra
     code, wall, peak = run_measured(cmd, out / "reconstruct.log")
     if code != 0:
         return Row(backend, scene.name, {}, note=f"failed (exit {code}, see {out / 'reconstruct.log'})")
@@ -95,8 +95,13 @@ def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extr
     n_kf = max(1, int(timings.get("keyframes", 0) or 0))
     stages = {k[:-3] if k.endswith("_ms") else k: v / n_kf for k, v in timings.get("stages_ms", {}).items()}
     stages["total"] = float(timings.get("total_ms", wall * 1000.0)) / n_kf
-    return Row(backend, scene.name, summarise_metrics(evaluate(out, scene)), stages, peak,
-               len(info.get("planes", [])), n_kf)
+    metrics = summarise_metrics(evaluate(out, scene))
+    tq_path = out / "texture_quality.json"
+    if tq_path.exists():
+        tq = json.loads(tq_path.read_text())
+        metrics.update(tex_PSNR_dB=tq.get("psnr_db"), tex_SSIM=tq.get("ssim"),
+                       tris_per_plane=tq.get("triangles_per_plane_median"), texturing_s=tq.get("texturing_s"))
+    return Row(backend, scene.name, metrics, stages, peak, len(info.get("planes", [])), n_kf)
 
 
 def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:
@@ -123,7 +128,8 @@ def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:
 def median_table(rows: list[Row]) -> str:
     """Markdown table: per method, the median over scenes of every column."""
     methods = list(dict.fromkeys(r.method for r in rows))
-    cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm"]
+    cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm",
+            "tex_PSNR_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
     stage_cols = list(dict.fromkeys(k for r in rows for k in r.ms_per_keyframe))
     head = ["method", "scenes"] + cols + [f"ms/kf {s}" for s in stage_cols] + ["peak MB", "planes"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

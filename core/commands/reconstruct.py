@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="texture resolution, metres per texel (0.01)")
     parser.add_argument("--lowpoly-tolerance", type=float, default=None, metavar="M",
                         help="polygon simplification tolerance, metres (0.03)")
+    parser.add_argument("--texture-report", action="store_true",
+                        help="also write texture_quality.json: PSNR/SSIM of the textured planes in held-out "
+                             "(non-key) frames, triangles per plane, texturing time")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -108,14 +111,23 @@ def surface_npz_bytes(chunks: list[tuple]) -> bytes:
     return buf.getvalue()
 
 
-def write_textured_outputs(meshes, sequence, result, out_dir) -> dict:
+def write_textured_outputs(meshes, sequence, result, out_dir, report: bool = False) -> dict:
     """Bake the keyframes into the plane meshes, then write planes.glb, planes.obj/.mtl/.png,
-    planes_textured.ply and preview.png (the middle keyframe beside its render)."""
+    planes_textured.ply and preview.png (the middle keyframe beside its render); with ``report``
+    also texture_quality.json (held-out PSNR/SSIM, triangles per plane, texturing seconds)."""
+    import json
+    import time
+
+    import numpy as np
+
+    from ..io.export import write_bytes_atomic
     from ..io.export_mesh import export_meshes
     from ..texture.bake import bake_textures
-    from ..texture.preview import write_preview_png
+    from ..texture.preview import held_out_texture_quality, write_preview_png
 
+    t0 = time.perf_counter()
     bake_textures(meshes, sequence, result.keyframe_indices, result.config.mesh)
+    bake_s = time.perf_counter() - t0
     by_id = {p.id: p for p in result.planes}
     extras = {m.plane_id: {"plane_id": int(m.plane_id), "label": by_id[m.plane_id].label}
               for m in meshes if m.plane_id in by_id}
@@ -123,6 +135,13 @@ def write_textured_outputs(meshes, sequence, result, out_dir) -> dict:
                for kind, path in export_meshes(meshes, out_dir, extras=extras).items()}
     middle = result.keyframe_indices[len(result.keyframe_indices) // 2]
     written["preview.png"] = write_preview_png(meshes, sequence, middle, Path(out_dir) / "preview.png")
+    if report:
+        tris = [len(m.faces) for m in meshes]
+        quality = held_out_texture_quality(meshes, sequence, result.keyframe_indices)
+        quality.update(texturing_s=bake_s, planes=len(meshes), triangles_per_plane_median=float(np.median(tris)),
+                       triangles_per_plane_max=int(max(tris)))
+        written["texture_quality.json"] = write_bytes_atomic(Path(out_dir) / "texture_quality.json",
+                                                             json.dumps(quality, indent=1).encode())
     return written
 
 
@@ -179,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
     meshes, _source = build_meshes(result.planes, cfg.mesh)
     paths = write_outputs(result, args.out, meshes)
     if not args.no_texture and meshes and result.keyframe_indices:
-        paths.update(write_textured_outputs(meshes, sequence, result, args.out))
+        paths.update(write_textured_outputs(meshes, sequence, result, args.out, args.texture_report))
     if args.save_surface:
         paths["surface.npz"] = write_bytes_atomic(Path(args.out) / "surface.npz", surface_npz_bytes(surface_chunks))
     for line in summary_lines(result, paths):

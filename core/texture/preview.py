@@ -84,3 +84,42 @@ def write_preview_png(meshes: list[PlaneMesh], sequence: FrameSequence, frame_in
         raise RuntimeError(f"could not encode the preview of frame {frame_index}")
     write_bytes_atomic(path, data.tobytes())
     return path
+
+
+def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """Mean SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, on grey levels 0-255) over
+    the pixels where mask is True."""
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return float("nan")
+    x = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    y = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    blur = lambda im: cv2.GaussianBlur(im, (11, 11), 1.5)  # noqa: E731
+    mx, my = blur(x), blur(y)
+    vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    ssim = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return float(ssim[m].mean())
+
+
+def held_out_texture_quality(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_indices: list[int],
+                             max_frames: int = 10) -> dict:
+    """PSNR / SSIM of the textured planes rendered into frames that were NOT keyframes, against those
+    real frames, masked to the pixels the planes cover. Up to ``max_frames`` evenly spread frames."""
+    keys = set(int(i) for i in keyframe_indices)
+    held = [i for i in range(len(sequence)) if i not in keys]
+    if not held or not meshes:
+        return {"frames": 0, "psnr_db": None, "ssim": None}
+    pick = [held[int(j)] for j in np.linspace(0, len(held) - 1, min(max_frames, len(held))).round()]
+    psnrs, ssims = [], []
+    for i in dict.fromkeys(pick):
+        frame = sequence.frame(i)
+        h, w = frame.color.shape[:2]
+        render, mask = render_textured(meshes, frame.K_color, frame.pose, w, h)
+        if mask.mean() < 0.01:
+            continue
+        psnrs.append(masked_psnr(render, frame.color, mask))
+        ssims.append(masked_ssim(render, frame.color, mask))
+    if not psnrs:
+        return {"frames": 0, "psnr_db": None, "ssim": None}
+    return {"frames": len(psnrs), "psnr_db": float(np.median(psnrs)), "ssim": float(np.median(ssims))}
