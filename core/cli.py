@@ -20,6 +20,7 @@ COMMANDS = {
     "eval": (".eval.command", "score a reconstruction against ground truth"),
     "bench": (".commands.bench", "speed and quality on synthetic rooms, peers side by side"),
     "blend": (".commands.blend", "headless batch: sequences -> .blend (+ .glb) through bpy"),
+    "train": (".commands.train", "train the neural backend's fragment network on synthetic rooms"),
 }
 
 

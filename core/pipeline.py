@@ -96,8 +96,13 @@ def resolve_backend(requested: str, has_depth: bool) -> str:
     if name not in GEOMETRY_BACKENDS:
         raise PlanarReconError(f"unknown geometry backend {requested!r}; choose one of {', '.join(GEOMETRY_BACKENDS)}")
     if name == "neural":
-        raise PlanarReconError("geometry backend 'neural' is not available yet; use 'depth' (input with depth) "
-                               "or 'mvs' (RGB only), or 'auto'")
+        try:
+            from .neural.backend import require_weights
+        except ImportError as exc:
+            raise PlanarReconError(f"geometry backend 'neural' is not available yet in this build ({exc}); use "
+                                   "'depth' (input with depth) or 'mvs' (RGB only), or 'auto'") from exc
+        require_weights()  # PlanarReconError naming what is missing
+        return "neural"
     if name == "auto":
         return "depth" if has_depth else "mvs"
     return name
@@ -321,6 +326,21 @@ class Reconstructor:
                 del self.keyframe_indices[-len(pending_idx):]
             self._t_end = time.perf_counter()
 
+    def _neural_fragment(self, frames: list[Frame], max_depth: float, timings: dict[str, float]):
+        """The 'neural' backend on one fragment: (fragment planes, surface points, normals, weights,
+        bounds); the network's time is 'geometry', its clustering 'detect' (core.neural.backend)."""
+        if getattr(self, "_neural", None) is None or self._neural_device != self.device:
+            from .neural.backend import NeuralBackend
+
+            self._neural = NeuralBackend(device=self.device)
+            self._neural_device = self.device
+        det = self._neural.detect(frames, max_depth_m=max_depth)
+        timings["detect"] = det.timings_ms.get("cluster", 0.0)
+        sizes = [(f.color.shape[1], f.color.shape[0]) for f in frames]
+        bounds = fragment_bounds(np.stack([f.pose for f in frames]), [f.K_color for f in frames], sizes, max_depth,
+                                 float(self.config.voxel_size_m))
+        return det.planes, det.points, det.normals, det.weights, bounds
+
     def _cancel(self, dropped_keyframes: int) -> None:
         self.cancelled = True
         msg = f"cancelled after {self.frames_done} of {self.frames_total} frames, {self.n_fragments} fragment(s)"
@@ -340,33 +360,44 @@ class Reconstructor:
 
         # geometry: per-keyframe depth -> sparse TSDF volume -> surface points
         t0 = time.perf_counter()
-        if self.backend == "depth":
+        neural_planes = None
+        if self.backend == "neural":
+            views = []
+            neural_planes, points, normals, weights, bounds = self._neural_fragment(frames, max_depth, timings)
+        elif self.backend == "depth":
             views = _depth_views(frames)
         else:
             views = _mvs_views(frames, self.device, max_depth)
-        if views:
+        if neural_planes is not None:
+            pass
+        elif views:
             sizes = [(v.depth_m.shape[1], v.depth_m.shape[0]) for v in views]
             bounds = fragment_bounds(np.stack([v.pose_c2w for v in views]), [v.K for v in views], sizes, max_depth, vs)
             volume = integrate_tsdf(views, vs, cfg.tsdf_truncation_voxels * vs, max_depth, bounds, self.device)
         else:
             bounds = None
             volume = SparseVolume.empty(vs, cfg.tsdf_truncation_voxels * vs)
-        points, normals, weights = surface_points(volume, self.device)
+        if neural_planes is None:
+            points, normals, weights = surface_points(volume, self.device)
         _sync(self.device)
-        timings["geometry"] = 1000.0 * (time.perf_counter() - t0)
+        timings["geometry"] = 1000.0 * (time.perf_counter() - t0) - timings["detect"]
 
         added: list[int] = []
         updated: list[int] = []
         removed: list[int] = []
         n_frag_planes = 0
         if len(points) == 0:
-            what = "valid depth" if volume.is_empty else "surface points"
+            what = "surface voxels" if neural_planes is not None else \
+                ("valid depth" if volume.is_empty else "surface points")
             self._warn(f"fragment {index} (frames {frame_indices[0]}-{frame_indices[-1]}): no {what} within "
                        f"{max_depth:g} m; nothing to detect", messages)
         else:
             t0 = time.perf_counter()
-            fragment_planes = detector(points, normals, weights, vs, cfg.detect)
-            timings["detect"] = 1000.0 * (time.perf_counter() - t0)
+            if neural_planes is not None:
+                fragment_planes = neural_planes          # clustered by the backend (timed as 'detect')
+            else:
+                fragment_planes = detector(points, normals, weights, vs, cfg.detect)
+                timings["detect"] = 1000.0 * (time.perf_counter() - t0)
             n_frag_planes = len(fragment_planes)
             if n_frag_planes == 0:
                 self._warn(f"fragment {index} (frames {frame_indices[0]}-{frame_indices[-1]}): no planes detected in "

@@ -64,9 +64,9 @@ def test_textured_room_depth_is_dense_and_accurate(textured_room):
         assert d.shape == (HEIGHT, WIDTH) and d.dtype == np.float32
         assert np.all(np.isfinite(d)) and d.min() >= 0 and d.max() <= 3.0 + 1e-4
     valid, rel = depth_errors(res.depth_maps, gt)
-    # measured on this scene: about 63% valid, median 0.55%, 99.6% within 5%
-    assert valid > 0.5
-    assert np.median(rel) < 0.01
+    # measured on this scene: 65% valid, median 0.55%, 94.8% within 2%, 99.6% within 5%
+    assert valid > 0.55
+    assert np.median(rel) < 0.008
     assert np.mean(rel < 0.02) > 0.9
     assert np.mean(rel < 0.05) > 0.98
     assert np.all([(d > 0).mean() > 0.3 for d in res.depth_maps])  # every keyframe, not only the middle
@@ -78,9 +78,9 @@ def test_floor_and_walls_are_recovered(textured_room):
     quads, res, gt, ids = textured_room["quads"], textured_room["result"], textured_room["depths"], textured_room["ids"]
     floor_id = [q.plane_id for q in quads[:6] if q.normal[2] > 0.9]
     wall_ids = [q.plane_id for q in quads[:6] if abs(q.normal[2]) < 0.1]
-    for plane_ids in (floor_id, wall_ids):
+    for plane_ids in (floor_id, wall_ids):  # measured: floor 54% valid, 99.0% within 5%; walls 62%, 99.8%
         valid, rel = depth_errors(res.depth_maps, gt, [np.isin(i, plane_ids) for i in ids])
-        assert valid > 0.4
+        assert valid > 0.45
         assert np.mean(rel < 0.05) > 0.97
 
 
@@ -94,10 +94,12 @@ def test_textureless_walls_become_holes_not_wrong_depths():
     wall_valid, _ = depth_errors(maps, depths, [np.isin(i, walls) for i in ids])
     textured_valid, _ = depth_errors(maps, depths, [~np.isin(i, walls) for i in ids])
     _, rel = depth_errors(maps, depths)
-    assert wall_valid < 0.03  # measured about 1%, a rim next to the textured table (edge fattening)
-    assert textured_valid > 0.4  # floor and table still come back
-    assert np.mean(rel < 0.05) > 0.93  # what is kept is right
-    assert np.median(rel) < 0.01
+    # measured: 1.5% of the wall pixels kept, a rim next to the textured table (edge fattening);
+    # 98.4% of all kept pixels within 5%
+    assert wall_valid < 0.03
+    assert textured_valid > 0.55  # floor and table still come back (measured 69%)
+    assert np.mean(rel < 0.05) > 0.96  # what is kept is right
+    assert np.median(rel) < 0.008
 
 
 @pytest.mark.slow
@@ -114,6 +116,20 @@ def test_wall_direction_is_found_in_a_rotated_world(textured_room):
     valid0, _ = depth_errors(base.depth_maps, textured_room["depths"])
     assert valid > 0.9 * valid0
     assert np.mean(rel < 0.05) > 0.98
+
+
+@pytest.mark.slow
+def test_torch_only_path_matches(textured_room, monkeypatch):
+    """The code path used on CUDA (avg_pool2d box filters instead of OpenCV), run here on the CPU."""
+    monkeypatch.setattr(sweep, "USE_OPENCV_BOX", False)
+    res = run_mvs(textured_room["colors"], [textured_room["K"]] * N_KEYFRAMES, textured_room["poses"])
+    valid, rel = depth_errors(res.depth_maps, textured_room["depths"])
+    valid0, _ = depth_errors(textured_room["result"].depth_maps, textured_room["depths"])
+    assert abs(valid - valid0) < 0.03 and np.mean(rel < 0.05) > 0.98
+    same = [(a > 0) & (b > 0) for a, b in zip(res.depth_maps, textured_room["result"].depth_maps)]
+    diff = np.concatenate([np.abs(a[m] - b[m]) / b[m] for a, b, m in zip(res.depth_maps,
+                                                                        textured_room["result"].depth_maps, same)])
+    assert np.median(diff) < 1e-3  # only the image borders of the box filter differ
 
 
 def test_degenerate_inputs_return_zero_maps():
@@ -172,7 +188,7 @@ def test_parabola_refinement_finds_the_vertex():
     true_index = torch.tensor([[3.3, 6.75], [1.5, 4.0]])
     hyp = torch.arange(10.0)[:, None, None]
     costs = 0.05 * (hyp - true_index[None]) ** 2 + 0.1
-    index, fitted, second, border, _ = sweep.refine_argmin(costs)
+    index, fitted, second, border = sweep.refine_argmin(costs)
     assert torch.allclose(index, true_index, atol=1e-4)
     assert torch.allclose(fitted, torch.full_like(fitted, 0.1), atol=1e-5)
     assert not border.any() and (second > fitted).all()
@@ -198,7 +214,7 @@ def test_plane_sweep_recovers_a_fronto_parallel_plane():
     a, b = sweep.projection_terms(K, src_from_ref, rays)
     depths = (1.0 / torch.linspace(1 / 3.0, 1 / 0.5, 64))[:, None]
     costs = sweep.sweep_costs(ref, src, a[None], b[None], depths, None, window_px=5, best_k=1, chunk=16)
-    index, _, _, _, _ = sweep.refine_argmin(costs)
+    index, _, _, _ = sweep.refine_argmin(costs)
     inv = 1 / 3.0 + index * (1 / 0.5 - 1 / 3.0) / 63
     rel = (1.0 / inv[5:-5, 20:-5] - 1.7).abs() / 1.7  # where the neighbour sees the plane
     assert torch.median(rel) < 0.005

@@ -66,11 +66,15 @@ class MvsConfig:
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
     best_k_views: int = 2
-    #: hypotheses warped at once (memory / speed trade-off)
-    chunk_planes: int = 16
+    #: hypotheses warped at once (memory / speed trade-off; small chunks stay in the CPU caches)
+    chunk_planes: int = 8
+    #: torch CPU threads during the call (restored afterwards); None = leave torch's setting. One thread is
+    #: the robust choice on a small shared CPU: with two threads each short elementwise op waits for both
+    #: cores, and any other busy process makes that several times slower than one thread
+    torch_threads: int | None = 1
     #: keep a pixel only if its aggregated cost 1 - ZNCC is at most this
     max_cost: float = 0.35
-    #: ... and its best cost is at most this fraction of the best cost away from the minimum (uniqueness)
+    #: ... and at most this fraction of the best cost outside +-2 hypotheses of its minimum (uniqueness)
     max_peak_ratio: float = 0.6
     #: ... and the intensity standard deviation of the reference window and of the 3x3 pixels around it
     #: is at least this (0-255 grey levels)
@@ -245,7 +249,7 @@ def _sweep_family(fam: _Family, ref: dict, srcs: dict, cfg: MvsConfig, min_d: fl
         depths, ok = depths[:, :1], None  # fronto-parallel: one depth per plane
     costs = sweep_costs(ref["gray"], srcs["gray"], srcs["a"], srcs["b"], depths, ok,
                         window_px=cfg.window_px, best_k=cfg.best_k_views, chunk=cfg.chunk_planes)
-    index, fitted, second, border, idx = refine_argmin(costs)
+    index, fitted, second, border = refine_argmin(costs)
     P = index.numel()
     return _Best(_depth_from_index(fam, index.reshape(P)), fitted.reshape(P), second.reshape(P),
                  border.reshape(P))
@@ -390,15 +394,13 @@ def geometric_consistency(depths: list[torch.Tensor], Ks: list[torch.Tensor], po
     return out
 
 
-def _remove_small_regions(depth_hw: np.ndarray, min_region_px: int, rel_step: float = 0.05) -> np.ndarray:
-    """Zero valid regions (4-connected, depth steps under rel_step) smaller than min_region_px."""
+def _remove_small_regions(depth_hw: np.ndarray, min_region_px: int) -> np.ndarray:
+    """Zero 4-connected valid regions smaller than min_region_px pixels (isolated specks)."""
     if min_region_px <= 1:
         return depth_hw
     valid = depth_hw > 0
     if not valid.any():
         return depth_hw
-    # break connections across depth jumps by marking jump edges invalid in a doubled grid would be exact;
-    # connected components on the valid mask is enough at this scale
     n, labels, stats, _ = cv2.connectedComponentsWithStats(valid.astype(np.uint8), connectivity=4)
     small = stats[:, cv2.CC_STAT_AREA] < min_region_px
     small[0] = False
@@ -431,6 +433,17 @@ def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarr
             max_depth_m: float = 3.0, config: MvsConfig | None = None) -> MvsResult:
     """estimate_depth_maps plus diagnostics (neighbours, wall yaw, per-stage timings)."""
     cfg = config or MvsConfig()
+    threads_before = torch.get_num_threads()
+    if cfg.torch_threads is not None and str(device).startswith("cpu"):
+        torch.set_num_threads(max(1, int(cfg.torch_threads)))
+    try:
+        return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg)
+    finally:
+        if torch.get_num_threads() != threads_before:
+            torch.set_num_threads(threads_before)
+
+
+def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig) -> MvsResult:
     t_start = time.perf_counter()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)

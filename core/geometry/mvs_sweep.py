@@ -13,13 +13,17 @@ import torch
 import torch.nn.functional as F
 
 
+#: use OpenCV's box filter for CPU float32 tensors (False: torch's avg_pool2d everywhere, as on CUDA)
+USE_OPENCV_BOX = True
+
+
 def box_mean(x: torch.Tensor, window_px: int) -> torch.Tensor:
     """Mean over a window_px x window_px box around each pixel of (..., H, W) float32.
 
     On the CPU OpenCV's running-sum box filter (borders reflected), several times faster than torch's
     avg_pool2d; elsewhere avg_pool2d (borders: mean of the pixels inside)."""
     shape = x.shape
-    if x.device.type == "cpu" and x.dtype == torch.float32:
+    if USE_OPENCV_BOX and x.device.type == "cpu" and x.dtype == torch.float32:
         src = x.detach().numpy()  # strided views are fine: every 2D slice must be contiguous
         if src.strides[-1] != 4 or src.strides[-2] != 4 * shape[-1]:
             src = np.ascontiguousarray(src)
@@ -126,8 +130,8 @@ def refine_argmin(costs: torch.Tensor, exclusion: int = 2):
     """Per pixel best hypothesis of a (D, H, W) cost volume with a parabola fit around it.
 
     Returns (index + subpixel offset (H, W) float, fitted minimum cost (H, W), second-best cost outside
-    +-exclusion hypotheses of the minimum (H, W), at_border (H, W) bool: the minimum is the first or last,
-    integer index of the minimum (H, W) long)."""
+    +-exclusion hypotheses of the minimum (H, W), at_border (H, W) bool: the minimum is the first or last
+    hypothesis or next to an out-of-range one (cost 2))."""
     D = costs.shape[0]
     c0, idx = costs.min(0)
     im = (idx - 1).clamp_min(0)
@@ -135,12 +139,12 @@ def refine_argmin(costs: torch.Tensor, exclusion: int = 2):
     cm = costs.gather(0, im[None])[0]
     cp = costs.gather(0, ip[None])[0]
     offset, fitted = parabola_offset(cm, c0, cp)
-    ar = torch.arange(D, device=costs.device)[:, None, None]
-    near = (ar - idx[None]).abs() <= exclusion
-    second = torch.where(near, torch.full_like(costs, 2.0), costs).min(0).values
+    # second best: blank the hypotheses around the minimum (scatter of 2*exclusion+1 slices), then amin
+    near = idx[None] + torch.arange(-exclusion, exclusion + 1, device=costs.device)[:, None, None]
+    second = costs.clone().scatter_(0, near.clamp_(0, D - 1), 2.0).amin(0)
     # a minimum next to the end of the valid range (the ends, or a neighbour out of the depth range: cost 2)
     at_border = (idx == 0) | (idx == D - 1) | (cm >= 1.999) | (cp >= 1.999)
-    return idx.to(costs.dtype) + offset, fitted, second, at_border, idx
+    return idx.to(costs.dtype) + offset, fitted, second, at_border
 
 
 def parabola_offset(cm: torch.Tensor, c0: torch.Tensor, cp: torch.Tensor):
