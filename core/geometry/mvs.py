@@ -477,7 +477,9 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     srcs = {}
     for r in refs:
         nb = neighbours[r]
-        ab = [projection_terms(Kt[s], torch.linalg.inv(Tt[s]) @ Tt[r], rays[r]) for s in nb]
+        # relative poses in float64: world coordinates may be large, the baselines small
+        rel = [torch.tensor(np.linalg.inv(poses_in[s]) @ poses_in[r], dtype=dt, device=dev) for s in nb]
+        ab = [projection_terms(Kt[s], src_from_ref, rays[r]) for s, src_from_ref in zip(nb, rel)]
         srcs[r] = {"gray": torch.stack([gray[s] for s in nb])[:, None],
                    "a": torch.stack([a for a, _ in ab]), "b": torch.stack([b for _, b in ab])}
     timings["prepare"] = time.perf_counter() - t0
@@ -489,7 +491,8 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     ones = torch.ones(h * w, device=dev, dtype=dt)
     for r in refs:
         ref = {"gray": gray[r]}
-        best[r] = _sweep_family(_family(ones, cfg.fronto_planes, min_d, max_d, fronto=True), ref, srcs[r], cfg, min_d, max_d)
+        fam = _family(ones, cfg.fronto_planes, min_d, max_d, fronto=True)
+        best[r] = _sweep_family(fam, ref, srcs[r], cfg, min_d, max_d)
     timings["sweep_fronto"] = time.perf_counter() - t0
 
     # dominant wall direction
