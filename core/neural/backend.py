@@ -73,7 +73,8 @@ class NeuralBackend:
     """Fragment planes from RGB keyframes with a trained :class:`.model.PlanarReconNet`."""
 
     def __init__(self, weights: str | Path | None = None, device: str = "cpu", cluster_config=None,
-                 min_plane_points: int = 30, inlier_distance_m: float = 0.05, model=None):
+                 min_plane_points: int = 30, inlier_distance_m: float = 0.05, model=None,
+                 occupancy_threshold: float | None = None):
         from .cluster import MeanShiftConfig
         from .train import load_model
 
@@ -87,6 +88,11 @@ class NeuralBackend:
         self.cluster_config = cluster_config or MeanShiftConfig()
         self.min_plane_points = int(min_plane_points)
         self.inlier_distance_m = float(inlier_distance_m)
+        #: finest-level voxels with occupancy probability above this are surface candidates; training
+        #: weights positives by 1.5 x N_neg / N_pos, which pushes probabilities up, so the weights file
+        #: may carry a threshold chosen on validation fragments (info['occupancy_threshold'])
+        self.occupancy_threshold = float(occupancy_threshold if occupancy_threshold is not None
+                                         else self.info.get("occupancy_threshold", 0.5))
 
     def detect(self, frames: list, max_depth_m: float | None = None) -> NeuralDetection:
         """Planes of one fragment from its keyframes (core.io.frames.Frame: color, K_color, pose)."""
@@ -114,7 +120,7 @@ class NeuralBackend:
             return _empty(voxels, timings)
         final = outputs[-1]
         dec = decode_voxels(final, self.model.anchors, cfg.distance_scale_m)
-        occ = dec["prob"] > 0.5
+        occ = dec["prob"] > self.occupancy_threshold
         det = planes_from_voxels(dec["plane_point"][occ], dec["normal"][occ], dec["distance_m"][occ],
                                  dec["vote"][occ], dec["prob"][occ], final.voxel_m, inp.local_from_world,
                                  self.cluster_config, self.min_plane_points, self.inlier_distance_m)

@@ -5,7 +5,8 @@ Per fragment, in its gravity-aligned local frame (:func:`.data.local_frame`):
 1. a 2D CNN + FPN (:mod:`.backbone`) turns every keyframe into feature maps at strides 16 / 8 / 4;
 2. three coarse-to-fine sparse volumes at 16 / 8 / 4 cm (``base_voxel_m`` x 4, 2, 1): the voxel
    centres are projected into every view and the level's feature map is sampled (bilinear); the
-   mean **and variance** over the views that see the voxel, the mean and variance of the colour,
+   mean **and variance** over the views that see the voxel, the mean and variance of the colour
+   (sampled at 4x the feature map's resolution: the full image at the finest level),
    the mean depth and the view count form the voxel's input (levels 1 and 2 add the parent voxel's
    feature, occupancy logit, normal-class logits and distance). Level 0 is every voxel of the
    fragment box seen by >= ``min_views`` views; at each level a sparse 3D U-Net (:mod:`.sparse`)
@@ -287,7 +288,9 @@ class PlanarReconNet(nn.Module):
         cfg = self.config
         dev = inp.images.device
         maps = self.backbone(inp.images)                                       # strides 4, 8, 16
-        rgbs = [F.adaptive_avg_pool2d(inp.images, m.shape[-2:]) for m in maps]
+        # colour statistics at 4x the feature resolution (full resolution at the finest level): a
+        # sharper photo-consistency cue than the features alone
+        rgbs = [inp.images if k == 0 else F.avg_pool2d(inp.images, 2 ** k) for k in range(N_LEVELS)]
         gx, gy, gz = (torch.arange(n, device=dev) for n in inp.dims)
         coords = torch.stack(torch.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
         extra = None
