@@ -136,3 +136,17 @@ def test_reconstructor_runs_the_neural_backend_end_to_end(monkeypatch, tmp_path)
         assert set(u.timings_ms) >= {"geometry", "detect", "track", "total"}
         assert u.surface_points is not None and u.surface_points.shape[1:] == (3,)
         assert u.bounds is not None
+
+
+def test_train_command_generates_rooms_trains_and_writes_weights(tmp_path):
+    from planarrecon_blender.core.cli import main
+
+    data, out = tmp_path / "frags", tmp_path / "run"
+    rc = main(["train", "--data", str(data), "--generate", "1", "--data-seed", "7", "--out", str(out), "--steps", "1",
+               "--image-size", "64x48", "--level-channels", "8,8,8", "--backbone-channels", "8,8,8"])
+    assert rc == 0
+    assert (data / "room00007.npz").exists()
+    assert (out / WEIGHTS_NAME).exists() and (out / CHECKPOINT_NAME).exists()
+    model, info = load_model(out / WEIGHTS_NAME)
+    assert info["step"] == 1 and model.config.level_channels == (8, 8, 8) and model.config.image_width == 64
+    assert '"step": 1' in (out / "train.log").read_text()

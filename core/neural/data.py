@@ -201,6 +201,16 @@ def anchor_normals(n_horizontal: int = 4) -> np.ndarray:
     return np.vstack([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], hor])
 
 
+def table_rows(table_ids: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(N,) int64 row of each id in ``table_ids`` (-1 where the id is not in the table)."""
+    if len(table_ids) == 0 or len(ids) == 0:
+        return np.full(len(ids), -1, np.int64)
+    order = np.argsort(table_ids, kind="stable")
+    sorted_ids = table_ids[order]
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(sorted_ids) - 1)
+    return np.where(sorted_ids[pos] == ids, order[pos], -1).astype(np.int64)
+
+
 def _voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """(N,) int64 key of the voxel of each point (N, 3) metres (+-20 km range at 1 cm)."""
     c = np.floor(points / voxel_m).astype(np.int64) + (1 << 20)
@@ -238,13 +248,10 @@ class FragmentTargets:
         side = n_l @ self.camera_centres.mean(0) + d_l
         flip = np.where(side < 0, -1.0, 1.0)
         n_l, d_l = n_l * flip[:, None], d_l * flip
-        id_to_row = {int(i): k for k, i in enumerate(frag.table_ids)}
 
         # labelled surface points (local frame), one per 2 cm voxel
         pts, pid = self._surface_points(frag, c2l, depth)
-        rows = np.array([id_to_row.get(int(i), -1) for i in np.unique(pid)], np.int64) if len(pid) else np.zeros(0, np.int64)
-        lut = dict(zip(np.unique(pid).tolist(), rows.tolist())) if len(pid) else {}
-        prow = np.array([lut[int(i)] for i in pid], np.int64) if len(pid) else np.zeros(0, np.int64)
+        prow = table_rows(np.asarray(frag.table_ids, np.int64), pid)
         keep = prow >= 0
         pts, prow = pts[keep], prow[keep]
         self.points = pts
