@@ -72,9 +72,11 @@ def evaluate(pred_dir: Path, scene: Path) -> dict[str, Any]:
 
 def summarise_metrics(result: dict[str, Any]) -> dict[str, Any]:
     g, s, p = result["geometry"], result["segmentation"], result["per_plane"]
+    large = result.get("large_planes") or {}
     return {"F": g["fscore"], "P": g["precision"], "R": g["recall"], "Acc_cm": _cm(g["acc_m"]),
             "Comp_cm": _cm(g["comp_m"]), "VOI": s["voi_bits"], "RI": s["ri"], "SC": s["sc"],
-            "plane_chamfer_cm": _cm(p.get("planar_chamfer_m"))}
+            "plane_chamfer_cm": _cm(p.get("planar_chamfer_m")),
+            "large_one_polygon": large.get("ok_fraction"), "large_planes": large.get("n_large")}
 
 
 def _cm(x):
@@ -128,7 +130,7 @@ def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:
 def median_table(rows: list[Row]) -> str:
     """Markdown table: per method, the median over scenes of every column."""
     methods = list(dict.fromkeys(r.method for r in rows))
-    cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm",
+    cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm", "large_one_polygon",
             "tex_PSNR_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
     stage_cols = list(dict.fromkeys(k for r in rows for k in r.ms_per_keyframe))
     head = ["method", "scenes"] + cols + [f"ms/kf {s}" for s in stage_cols] + ["peak MB", "planes"]

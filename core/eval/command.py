@@ -117,6 +117,11 @@ def format_table(result: dict) -> str:
         f"  Accuracy {_fmt(p['accuracy_m'], 100, 2):>8} cm   matched pred plane -> GT plane",
         f"  Chamfer  {_fmt(p['planar_chamfer_m'], 100, 2):>8} cm",
     ]
+    lp = result.get("large_planes")
+    if lp and lp["n_large"]:
+        counts = ", ".join(f"{k} {v}" for k, v in lp["status_counts"].items() if v and k != "ok")
+        lines.append(f"large planes (> {lp['min_area_m2']:g} m2): {lp['n_ok']} of {lp['n_large']} are one polygon "
+                     f"of <= {lp['max_vertices']} vertices" + (f" (not: {counts})" if counts else ""))
     return "\n".join(lines)
 
 

@@ -27,6 +27,7 @@ from .metrics import (
     plane_areas,
     sample_surface,
 )
+from .polygons import large_plane_report, polygon_stats
 from .visibility import find_visibility_frames, frame_indices, observed_mask
 
 CACHE_ENTRIES = 4
@@ -153,9 +154,28 @@ def evaluate_paths(
     result = evaluate_samples(
         pred_points, pred_labels, gt_points, gt_labels, areas, threshold_m, top_k, max_dist_m, gt_observed=observed
     )
+    result["large_planes"] = _large_planes(pred, pred_points, pred_labels, gt_points, gt_labels, areas, observed,
+                                           threshold_m)
     result["settings"] = evaluation_settings(density_per_m2, voxel_m, threshold_m, top_k, max_dist_m, seed)
     result["pred_path"] = None if pred.path is None else str(pred.path)
     result["gt_path"] = str(gt.path)
     result["gt_set_description"] = description
     result["visibility"] = visibility
     return result
+
+
+def observed_plane_areas(gt_labels: np.ndarray, areas_m2: dict[int, float], observed: np.ndarray | None) -> dict[int, float]:
+    """Each GT plane's area (m^2) times the observed share of its samples (the full area without a mask)."""
+    if observed is None:
+        return dict(areas_m2)
+    ids, n_full = np.unique(gt_labels, return_counts=True)
+    n_obs = np.bincount(np.searchsorted(ids, gt_labels[observed]), minlength=len(ids))
+    return {int(k): float(areas_m2.get(int(k), 0.0)) * float(a) / float(b) for k, a, b in zip(ids, n_obs, n_full) if a}
+
+
+def _large_planes(pred: LabelledMesh, pred_points, pred_labels, gt_points, gt_labels, areas, observed, threshold_m):
+    """``polygons.large_plane_report`` on the observed GT (or the full GT without a mask)."""
+    points, labels = (gt_points, gt_labels) if observed is None else (gt_points[observed], gt_labels[observed])
+    return large_plane_report(points, labels, observed_plane_areas(gt_labels, areas, observed), pred_points,
+                              pred_labels, polygon_stats(pred.vertices, pred.faces, pred.face_labels),
+                              threshold_m=threshold_m)
