@@ -191,16 +191,19 @@ def test_candidates_come_from_the_fragment_region_only():
     assert len(large.updated) == 1 and not large.added and not large.removed
 
 
-def test_planes_are_copies_and_empty_fragments_change_nothing(cloud):
+def test_planes_are_read_only_snapshots_and_empty_fragments_change_nothing(cloud):
     pm = PlaneMap(VOXEL, TrackConfig())
     upd = pm.integrate([], 0)
     assert upd.added == [] and upd.updated == [] and upd.removed == [] and pm.planes() == []
     frag = room_fragments(cloud, [0.0])[0]
     pm.integrate([p for _, p in frag], 1)
     before = pm.planes()
-    before[0].points[:] = 0.0
-    before[0].normal[:] = 0.0
+    with pytest.raises(ValueError):  # shared read-only arrays: a snapshot cannot change the map
+        before[0].points[:] = 0.0
+    with pytest.raises(ValueError):
+        before[0].normal[:] = 0.0
     before[0].fragments_seen.append(99)
+    assert pm.planes()[0].points is before[0].points  # no copy of the support per snapshot
     after = pm.plane(before[0].id)
     assert np.abs(after.points).max() > 0 and np.linalg.norm(after.normal) > 0.99
     assert 99 not in after.fragments_seen

@@ -107,7 +107,7 @@ class PlaneMap:
         return len(self._records)
 
     def planes(self) -> list[Plane]:
-        """Copies of every map plane (sorted by id), labelled; safe to hand to another thread."""
+        """Every map plane (sorted by id), labelled, with read-only arrays; safe to hand to another thread."""
         with self._lock:
             labels = self._labels()
             return [self._plane_copy(self._records[k], labels[k]) for k in sorted(self._records)]
@@ -136,14 +136,19 @@ class PlaneMap:
             return self._grid.lookup(voxel_coords(points_m, self.voxel_size_m))
 
     def _plane_copy(self, rec: _Record, label: str) -> Plane:
+        """The plane as a ``Plane`` whose arrays are read-only and shared between copies: they are
+        rebuilt (``rec.cache = None``) whenever the plane changes, so a snapshot of the whole map
+        costs O(planes), not O(support points), per fragment."""
         if rec.cache is None:
-            proj = rec.points - (rec.points @ rec.normal + rec.offset)[:, None] * rec.normal[None, :]
-            rec.cache = Plane(id=rec.id, normal=rec.normal.copy(), offset=float(rec.offset),
-                              points=proj.astype(np.float32), support=float(len(rec.keys)),
-                              fragments_seen=list(rec.fragments_seen))
+            proj = (rec.points - (rec.points @ rec.normal + rec.offset)[:, None] * rec.normal[None, :]).astype(np.float32)
+            normal = rec.normal.copy()
+            proj.setflags(write=False)
+            normal.setflags(write=False)
+            rec.cache = Plane(id=rec.id, normal=normal, offset=float(rec.offset), points=proj,
+                              support=float(len(rec.keys)), fragments_seen=list(rec.fragments_seen))
         c = rec.cache
-        return Plane(id=c.id, normal=c.normal.copy(), offset=c.offset, points=c.points.copy(), support=c.support,
-                     label=label, fragments_seen=list(c.fragments_seen))
+        return Plane(id=c.id, normal=c.normal, offset=c.offset, points=c.points, support=c.support,
+                     label=label, fragments_seen=list(rec.fragments_seen))
 
     # ------------------------------------------------------------------ integration
     def integrate(self, fragment_planes: list, fragment_index: int) -> MapUpdate:
