@@ -210,6 +210,8 @@ class Reconstructor:
         self.keyframe_indices: list[int] = []
         self.warnings: list[str] = []
         self.stage_ms = {s: 0.0 for s in STAGES}
+        #: per fragment: keyframes, milliseconds per stage and in total, map size after it
+        self.fragment_timings: list[dict[str, float]] = []
         self.n_fragments = 0
         self.frames_done = 0
         self.frames_total = 0
@@ -247,6 +249,7 @@ class Reconstructor:
             "per_keyframe_ms": per_kf,
             "keyframes": nk,
             "fragments": self.n_fragments,
+            "per_fragment": [dict(f) for f in self.fragment_timings],
             "frames_read": self.frames_done,
             "frames_total": self.frames_total,
         }
@@ -411,10 +414,13 @@ class Reconstructor:
         for s in STAGES:
             self.stage_ms[s] += timings[s]
         timings["total"] = sum(timings[s] for s in STAGES)
+        snapshot = _snapshot(self._planes())
+        self.fragment_timings.append({"keyframes": len(frame_indices), **{f"{k}_ms": round(v, 2) for k, v in timings.items()},
+                                      "map_planes": len(snapshot)})
         self.n_fragments += 1
         return FragmentUpdate(fragment_index=index, keyframe_indices=list(frame_indices),
                               frames_done=self.frames_done, frames_total=self.frames_total,
-                              planes=_snapshot(self._planes()), added=added, updated=updated, removed=removed,
+                              planes=snapshot, added=added, updated=updated, removed=removed,
                               timings_ms=timings, n_surface_points=int(len(points)),
                               n_fragment_planes=n_frag_planes, surface_points=points, surface_normals=normals,
                               surface_weights=weights, messages=messages, bounds=bounds)

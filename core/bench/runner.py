@@ -155,3 +155,49 @@ def median_table(rows: list[Row]) -> str:
 
 def _f(x, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
+
+
+def long_sequence_row(scene: Path, out_root: Path, backend: str, device: str, n_fragments: int = 10) -> dict[str, Any]:
+    """One long reconstruction (no texturing): peak memory and how the cost of a fragment evolves.
+
+    Returns the run's peak RSS (MB), wall seconds, keyframes, fragments, map planes at the end, and the
+    engine's milliseconds per keyframe over the first and the last ``n_fragments`` full fragments
+    (the tail fragment, which may be shorter, is left out) with their ratio (last / first).
+    """
+    out = out_root / scene.name / f"{backend}_long"
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = CLI + ["reconstruct", str(scene), "--out", str(out), "--geometry", backend, "--device", device,
+                 "--quiet", "--no-texture"]
+    code, wall, peak = run_measured(cmd, out / "reconstruct.log")
+    if code != 0:
+        return {"scene": scene.name, "backend": backend, "note": f"failed (exit {code}, see {out / 'reconstruct.log'})"}
+    timings = json.loads((out / "planes.json").read_text()).get("timings", {})
+    frags = timings.get("per_fragment", [])
+    full = [f for f in frags if f.get("keyframes", 0) == max((g.get("keyframes", 0) for g in frags), default=0)]
+
+    def ms_per_keyframe(part: list[dict]) -> float | None:
+        kf = sum(f["keyframes"] for f in part)
+        return sum(f["total_ms"] for f in part) / kf if kf else None
+
+    first, last = ms_per_keyframe(full[:n_fragments]), ms_per_keyframe(full[-n_fragments:])
+    return {"scene": scene.name, "backend": backend, "peak_mb": peak, "wall_s": wall,
+            "frames": timings.get("frames_read"), "keyframes": timings.get("keyframes"),
+            "fragments": timings.get("fragments"), "map_planes": frags[-1].get("map_planes") if frags else 0,
+            "first_ms_per_kf": first, "last_ms_per_kf": last,
+            "last_over_first": (last / first) if first and last else None, "n_fragments_compared": n_fragments}
+
+
+def long_sequence_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of ``long_sequence_row`` results."""
+    head = ["scene", "backend", "frames", "keyframes", "fragments", "map planes", "peak MB", "wall s",
+            "ms/kf first 10 fragments", "ms/kf last 10", "last / first"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        if "note" in r:
+            lines.append(f"| {r['scene']} | {r['backend']} | {r['note']} |" + " |" * (len(head) - 3))
+            continue
+        lines.append("| " + " | ".join([r["scene"], r["backend"], str(r["frames"]), str(r["keyframes"]),
+                                        str(r["fragments"]), str(r["map_planes"]), _f(r["peak_mb"], 0),
+                                        _f(r["wall_s"], 0), _f(r["first_ms_per_kf"], 1), _f(r["last_ms_per_kf"], 1),
+                                        _f(r["last_over_first"], 2)]) + " |")
+    return "\n".join(lines)

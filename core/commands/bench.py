@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
     parser.add_argument("--no-peers", action="store_true", help="skip the Open3D peers")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--long-frames", type=int, default=0, metavar="N",
+                        help="also run the long-sequence check: one N-frame synth room (e.g. 1000) per backend, "
+                             "peak memory and ms per keyframe of the first vs the last 10 fragments")
+    parser.add_argument("--long-seed", type=int, default=1010, help="seed of the long-sequence room (1010)")
     parser.add_argument("--out", metavar="FILE", help="also write the table and the per-scene rows (JSON) here")
 
 
@@ -36,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     scenes_dir, work = Path(args.scenes_dir), Path(args.work_dir)
     scenes_dir.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]  # --seeds '' runs only the long check
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     rows = []
     for seed in seeds:
@@ -50,9 +54,18 @@ def run(args: argparse.Namespace) -> int:
                 for peer in runner.peer_rows(scene, work, row):
                     rows.append(peer)
                     print(f"  {peer.method}: {peer.metrics}", flush=True)
-    table = runner.median_table(rows)
+    table = runner.median_table(rows) if rows else ""
+    long_rows = []
+    if args.long_frames > 0:
+        print(f"long sequence: seed {args.long_seed}, {args.long_frames} frames", flush=True)
+        scene = runner.ensure_scene(scenes_dir, args.long_seed, args.long_frames, args.size, work, args.synth_engine)
+        for backend in backends:
+            long_rows.append(runner.long_sequence_row(scene, work, backend, args.device))
+            print(f"  {backend}: {long_rows[-1]}", flush=True)
+        table += ("\n\n" if table else "") + runner.long_sequence_table(long_rows)
     print()
     print(table)
     if args.out:
-        Path(args.out).write_text(json.dumps({"table": table, "rows": [asdict(r) for r in rows]}, indent=1))
+        Path(args.out).write_text(json.dumps({"table": table, "rows": [asdict(r) for r in rows],
+                                              "long_rows": long_rows}, indent=1))
     return 0
