@@ -41,12 +41,25 @@ def test_polygon_stats_counts_pieces_and_distinct_corners():
     b = quad(2, 3, 0, 1)
     v, f, lab = mesh((*a, 7), (*b, 7), (*quad(0, 1, 2, 3), 9))
     stats = polygon_stats(v, f, lab)
-    assert stats[7] == (2, 8)
-    assert stats[9] == (1, 4)
+    assert stats[7] == (2, 8, 4)
+    assert stats[9] == (1, 4, 4)
     # the same quad with every triangle's corners duplicated still has 4 corners and is one piece
     tri = v[f[lab == 9]].reshape(-1, 3)
     stats_dup = polygon_stats(tri, np.arange(len(tri)).reshape(-1, 3), np.full(2, 9))
-    assert stats_dup[9] == (1, 4)
+    assert stats_dup[9] == (1, 4, 4)
+
+
+def test_polygon_stats_separates_the_outer_boundary_from_holes():
+    # a 2 x 2 square with a 1 x 1 square hole, triangulated as a frame of 8 triangles
+    outer = [[0, 0], [2, 0], [2, 2], [0, 2]]
+    inner = [[0.5, 0.5], [1.5, 0.5], [1.5, 1.5], [0.5, 1.5]]
+    v = np.array([[x, y, 0.0] for x, y in outer + inner])
+    f = []
+    for i in range(4):
+        j = (i + 1) % 4
+        f += [[i, j, 4 + j], [i, 4 + j, 4 + i]]
+    stats = polygon_stats(v, np.array(f), np.full(8, 3))
+    assert stats[3] == (1, 8, 4)
 
 
 def test_report_statuses():
@@ -85,7 +98,7 @@ def test_report_vertex_limit():
         p_pts, p_lab = samples(pv, pf, pl)
         r = large_plane_report(g_pts, g_lab, area, p_pts, p_lab, polygon_stats(pv, pf, pl))
         assert r["planes"][0]["status"] == expected, (n, r["planes"][0])
-        assert r["planes"][0]["vertices"] == n
+        assert r["planes"][0]["vertices"] == n and r["planes"][0]["outer_vertices"] == n
 
 
 def test_report_with_empty_prediction():

@@ -10,9 +10,9 @@ at most 16 vertices. "Appears as one polygon" is measured on the sampled surface
 * the predicted plane holding most of the covered points is its *match*; when it
   holds less than ``min_share`` of them the GT plane is ``split`` over several
   predicted planes;
-* the match's mesh must be one connected polygon (``pieces`` = 1) with at most
-  ``max_vertices`` distinct vertices, hole corners included; otherwise the plane is
-  ``fragmented`` or ``too_many_vertices``; else ``ok``.
+* the match's mesh must be one connected polygon (``pieces`` = 1) whose outer boundary has
+  at most ``max_vertices`` corners (holes such as windows are counted apart, in
+  ``vertices``); otherwise the plane is ``fragmented`` or ``too_many_vertices``; else ``ok``.
 
 A predicted plane that also covers a neighbouring GT plane (a door merged into its
 wall) still counts as ``ok`` for the larger one; ``merged_share`` (the share of the
@@ -30,33 +30,58 @@ MIN_AREA_M2 = 0.25
 MAX_VERTICES = 16
 
 
-def polygon_stats(vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray) -> dict[int, tuple[int, int]]:
-    """Per label: (connected pieces, distinct vertices) of its faces.
+def _outer_loop_vertices(tri: np.ndarray, uniq_positions: np.ndarray) -> int:
+    """Corners on the longest boundary loop of one connected piece (its outer boundary).
 
-    Vertices are identified by position (rounded to 0.1 mm), so a mesh that
-    duplicates vertices per triangle still counts each corner once.
+    ``tri`` (F, 3) local vertex ids; boundary edges are the edges used by one triangle only.
+    """
+    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    boundary = edges[count == 1]
+    if len(boundary) == 0:
+        return 0
+    n = int(tri.max()) + 1
+    graph = coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(n, n))
+    _, loop_of = connected_components(graph, directed=False)
+    on_boundary = np.unique(boundary)
+    lengths = np.linalg.norm(uniq_positions[boundary[:, 0]] - uniq_positions[boundary[:, 1]], axis=1)
+    perimeter = np.bincount(loop_of[boundary[:, 0]], weights=lengths, minlength=n)
+    outer = int(np.argmax(perimeter))
+    return int(np.sum(loop_of[on_boundary] == outer))
+
+
+def polygon_stats(vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray) -> dict[int, tuple[int, int, int]]:
+    """Per label: (connected pieces, distinct vertices, vertices of the outer boundary) of its faces.
+
+    Vertices are identified by position (rounded to 0.1 mm), so a mesh that duplicates vertices per
+    triangle still counts each corner once. The outer boundary is the longest boundary loop of the
+    largest piece; the other loops are holes (windows, doors).
     """
     vertices = np.asarray(vertices, np.float64).reshape(-1, 3)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     face_labels = np.asarray(face_labels, np.int64).reshape(-1)
     if len(faces) == 0:
         return {}
-    _, vertex_key = np.unique(np.round(vertices / 1e-4).astype(np.int64), axis=0, return_inverse=True)
+    keys, first, vertex_key = np.unique(np.round(vertices / 1e-4).astype(np.int64), axis=0, return_index=True,
+                                        return_inverse=True)
     vertex_key = vertex_key.reshape(-1)
-    stats: dict[int, tuple[int, int]] = {}
+    positions = vertices[first]
+    stats: dict[int, tuple[int, int, int]] = {}
     order = np.argsort(face_labels, kind="stable")
     labels_sorted = face_labels[order]
     starts = np.flatnonzero(np.r_[True, labels_sorted[1:] != labels_sorted[:-1]])
     ends = np.r_[starts[1:], len(order)]
     for s, e in zip(starts, ends):
-        keys = vertex_key[faces[order[s:e]]]  # (f, 3) position ids of this label's triangles
-        uniq, local = np.unique(keys.reshape(-1), return_inverse=True)
+        keys_f = vertex_key[faces[order[s:e]]]  # (f, 3) position ids of this label's triangles
+        uniq, local = np.unique(keys_f.reshape(-1), return_inverse=True)
         local = local.reshape(-1, 3)
         rows = np.r_[local[:, 0], local[:, 1]]
         cols = np.r_[local[:, 1], local[:, 2]]
         graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(uniq), len(uniq)))
-        pieces, _ = connected_components(graph, directed=False)
-        stats[int(labels_sorted[s])] = (int(pieces), int(len(uniq)))
+        pieces, piece_of = connected_components(graph, directed=False)
+        biggest = np.bincount(piece_of[local[:, 0]], minlength=pieces).argmax()
+        outer = _outer_loop_vertices(local[piece_of[local[:, 0]] == biggest], positions[uniq])
+        stats[int(labels_sorted[s])] = (int(pieces), int(len(uniq)), outer)
     return stats
 
 
@@ -93,7 +118,8 @@ def large_plane_report(
     for gid in large:
         mine = gt_labels == gid
         entry = {"gt_id": gid, "gt_area_m2": round(float(gt_area_m2[gid]), 4), "covered": 0.0, "pred_id": None,
-                 "share": 0.0, "merged_share": None, "pieces": None, "vertices": None, "status": "missing"}
+                 "share": 0.0, "merged_share": None, "pieces": None, "outer_vertices": None, "vertices": None,
+                 "status": "missing"}
         planes.append(entry)
         if not len(pred_points) or not mine.any():
             continue
@@ -107,13 +133,13 @@ def large_plane_report(
         entry["pred_id"] = pid
         entry["share"] = round(float(counts[best] / counts.sum()), 4)
         entry["merged_share"] = round(float(np.mean(gt_of_pred[pred_labels == pid] == gid)), 4)
-        pieces, n_vertices = pred_polygons.get(pid, (0, 0))
-        entry["pieces"], entry["vertices"] = pieces, n_vertices
+        pieces, n_vertices, n_outer = pred_polygons.get(pid, (0, 0, 0))
+        entry["pieces"], entry["vertices"], entry["outer_vertices"] = pieces, n_vertices, n_outer
         if entry["share"] < min_share:
             entry["status"] = "split"
         elif pieces != 1:
             entry["status"] = "fragmented"
-        elif n_vertices > max_vertices:
+        elif n_outer > max_vertices:
             entry["status"] = "too_many_vertices"
         else:
             entry["status"] = "ok"
