@@ -2,19 +2,23 @@
 
 With INVOKE_DEFAULT (the panel button) a worker thread runs the engine and never touches bpy: it
 pushes messages into a queue. A modal timer on the main thread drains the queue and creates or
-updates the plane objects as each fragment finishes; Esc asks the worker to stop and keeps what
-was built. In background mode (``bpy.app.background``, no event loop: timers and modal handlers
-never run) the operator runs synchronously in ``execute()``.
+updates the plane objects as each fragment finishes, a few at a time: each message becomes small
+steps (one per object), and one tick runs steps for at most ``tick_budget_s`` before giving the UI
+back. Esc asks the worker to stop and keeps what was built. In background mode
+(``bpy.app.background``, no event loop: timers and modal handlers never run) the operator runs
+synchronously in ``execute()``, every step at once.
 
 Messages (plain Python, made in the worker): Opened, FragmentBuilt, Finished, Failed, then Done.
 """
 
 from __future__ import annotations
 
+import importlib
 import queue
 import threading
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -169,7 +173,12 @@ class ReconstructionJob:
 
 
 class SceneApplier:
-    """Turns worker messages into Blender objects in the collection "PlanarRecon <sequence>"."""
+    """Turns worker messages into Blender objects in the collection "PlanarRecon <sequence>".
+
+    ``enqueue(message)`` turns a message into small queued steps (one per plane object created,
+    updated or removed, plus the bookkeeping around them); ``run_steps(budget_s)`` runs them in
+    order until the budget is used, so the modal timer can spread a big result over several ticks.
+    ``apply(message)`` does both at once (the synchronous paths)."""
 
     def __init__(self, scene: bpy.types.Scene, path: str, config):
         self.scene_name = scene.name
@@ -181,11 +190,16 @@ class SceneApplier:
         self.frames_total = 0
         self.fragments = 0
         self.live_plane_count = 0
+        self.final_done = 0
+        self.final_total = 0
         self.error: str | None = None
         self.error_details = ""
         self.cancelled = False
         self.finished = False
         self.done = False
+        #: (kind, step) in order; kind is "opened", "fragment", "final", "failed" or "done"
+        self._steps: deque[tuple[str, Callable[[], None]]] = deque()
+        self._step_estimate_s = 0.0
 
     @property
     def progress(self) -> float:
@@ -198,6 +212,11 @@ class SceneApplier:
         return len(self.objects.plane_ids) if self.objects is not None else 0
 
     @property
+    def pending(self) -> int:
+        """Steps queued and not run yet."""
+        return len(self._steps)
+
+    @property
     def status_text(self) -> str:
         if self.error:
             return f"Failed: {self.error}"
@@ -205,46 +224,126 @@ class SceneApplier:
             return "Opening the sequence"
         if self.finished:
             return f"{self.plane_count} planes" + (" (cancelled)" if self.cancelled else "")
+        if self.final_total:
+            return f"{self.sequence_name}: textured planes {self.final_done}/{self.final_total}"
         return (f"{self.sequence_name}: fragment {self.fragments}, {self.frames_done}/{self.frames_total} frames, "
                 f"{max(self.plane_count, self.live_plane_count)} planes")
 
+    # -- running the steps
+
     def apply(self, message) -> None:
+        """Apply ``message`` completely, now (with whatever was still queued before it)."""
+        self.enqueue(message)
+        self.run_steps()
+
+    def run_steps(self, budget_s: float | None = None, min_steps: int = 1) -> dict[str, int]:
+        """Run queued steps in order: all of them, or (with ``budget_s``, seconds) ``min_steps`` and then
+        more while the next one is expected to end within the budget (expected: the recent step
+        durations, which grow while the worker competes for the interpreter). Returns how many steps
+        of each kind ran."""
+        start = time.perf_counter()
+        ran: dict[str, int] = {}
+        count = 0
+        while self._steps:
+            if (budget_s is not None and count >= min_steps
+                    and time.perf_counter() - start + self._step_estimate_s > budget_s):
+                break
+            kind, step = self._steps.popleft()
+            t0 = time.perf_counter()
+            step()
+            took = time.perf_counter() - t0
+            self._step_estimate_s = max(took, 0.7 * self._step_estimate_s + 0.3 * took)
+            ran[kind] = ran.get(kind, 0) + 1
+            count += 1
+        return ran
+
+    def _push(self, kind: str, step: Callable[[], None]) -> None:
+        self._steps.append((kind, step))
+
+    # -- messages -> steps (no Blender data is touched until the steps run)
+
+    def enqueue(self, message) -> None:
+        """Queue the steps that apply ``message``."""
         if isinstance(message, Opened):
-            self.sequence_name = message.name
-            self.frames_total = message.frames
-            scene = bpy.data.scenes[self.scene_name]
-            collection = bo.replace_collection(scene, bo.result_collection_name(message.name))
-            self.objects = bo.PlaneObjects(collection)
+            self._push("opened", lambda: self._open(message))
         elif isinstance(message, FragmentBuilt):
-            self.fragments += 1
-            self.frames_done, self.frames_total = message.frames_done, message.frames_total
-            self.live_plane_count = message.map_size
+            self._push("fragment", lambda: self._count_fragment(message))
             if message.meshes is None:
                 return
             meshes = {int(m.plane_id): m for m in message.meshes}
             for plane in message.planes:
                 mesh = meshes.get(int(plane.id))
                 if mesh is None or len(mesh.faces) == 0:
-                    self.objects.remove(int(plane.id))
+                    self._push("fragment", lambda pid=int(plane.id): self.objects.remove(pid))
                 else:
-                    self.objects.upsert(plane, mesh)
+                    self._push("fragment", lambda plane=plane, mesh=mesh: self.objects.upsert(plane, mesh))
             for pid in message.removed:
-                self.objects.remove(pid)
+                self._push("fragment", lambda pid=int(pid): self.objects.remove(pid))
         elif isinstance(message, Finished):
-            self.finished = True
-            self.cancelled = message.cancelled
             if not message.cancelled:
                 meshes = {int(m.plane_id): m for m in message.meshes if len(m.faces)}
                 planes = [p for p in message.planes if int(p.id) in meshes]
-                self.objects.keep_only(int(p.id) for p in planes)
+                self._push("final", lambda: self._start_final({int(p.id) for p in planes}))
                 for plane in planes:
-                    self.objects.upsert(plane, meshes[int(plane.id)], message.pngs.get(int(plane.id)))
-            bo.tag_result(self.objects.collection, sequence_name=self.sequence_name, sequence_path=self.path,
-                          result=message.result, config=self.config, cancelled=message.cancelled)
+                    pid = int(plane.id)
+                    self._push("final", lambda plane=plane, mesh=meshes[pid], png=message.pngs.get(pid):
+                               self._final_upsert(plane, mesh, png))
+            self._push("final", lambda: self._finish(message))
         elif isinstance(message, Failed):
-            self.error, self.error_details = message.message, message.details
+            self._push("failed", lambda: self._fail(message))
         elif isinstance(message, Done):
-            self.done = True
+            self._push("done", self._done)
+
+    # -- the steps
+
+    def _open(self, message: Opened) -> None:
+        self.sequence_name = message.name
+        self.frames_total = message.frames
+        scene = bpy.data.scenes[self.scene_name]
+        collection = bo.replace_collection(scene, bo.result_collection_name(message.name))
+        self.objects = bo.PlaneObjects(collection)
+
+    def _count_fragment(self, message: FragmentBuilt) -> None:
+        self.fragments += 1
+        self.frames_done, self.frames_total = message.frames_done, message.frames_total
+        self.live_plane_count = message.map_size
+
+    def _start_final(self, keep: set[int]) -> None:
+        """Queue, first, the removal of every object not in the final result (one step each)."""
+        self.final_done, self.final_total = 0, len(keep)
+        drop = [pid for pid in self.objects.plane_ids if pid not in keep]
+        self._steps.extendleft(reversed([("final", lambda pid=pid: self.objects.remove(pid)) for pid in drop]))
+
+    def _final_upsert(self, plane, mesh, png: bytes | None) -> None:
+        self.objects.upsert(plane, mesh, png)
+        self.final_done += 1
+
+    def _finish(self, message: Finished) -> None:
+        self.finished = True
+        self.cancelled = message.cancelled
+        bo.tag_result(self.objects.collection, sequence_name=self.sequence_name, sequence_path=self.path,
+                      result=message.result, config=self.config, cancelled=message.cancelled)
+
+    def _fail(self, message: Failed) -> None:
+        self.error, self.error_details = message.message, message.details
+
+    def _done(self) -> None:
+        self.done = True
+
+
+#: engine modules the pipeline imports only when a run starts; the modal path imports them on the main
+#: thread before starting the worker, as an import in the worker holds the interpreter lock for up to
+#: a quarter of a second at a time (scipy.optimize), and the UI waits for it
+WORKER_IMPORTS = ("..core.detect.planes", "..core.track.plane_map", "..core.geometry.mvs", "..core.neural.backend")
+
+
+def import_worker_modules() -> None:
+    """Import WORKER_IMPORTS now (cheap when done already); one that fails is left to the worker to report."""
+    for name in WORKER_IMPORTS:
+        try:
+            importlib.import_module(name, __package__)
+        except Exception:  # noqa: BLE001 - the worker meets the same error and reports it as a Failed message
+            pass
 
 
 def is_headless(context) -> bool:
@@ -256,8 +355,9 @@ class ReconstructModal:
     """invoke / modal / execute / cancel of the reconstruct operator, as a plain mix-in class so that
     tests can drive it with fake events and a fake context."""
 
-    #: seconds of main-thread work per timer tick before giving the UI back
-    tick_budget_s = 0.05
+    #: seconds of main-thread work per timer tick before giving the UI back: half of the 50 ms a tick may
+    #: take, as a step can run longer than the recent ones while the worker competes for the interpreter
+    tick_budget_s = 0.025
     timer_step_s = 0.1
 
     _job: ReconstructionJob | None = None
@@ -344,11 +444,19 @@ class ReconstructModal:
     def invoke(self, context, event):
         if is_headless(context):
             return self.execute(context)
+        return self.start_modal(context)
+
+    def start_modal(self, context):
+        """Start the worker, the timer and the modal handler (the interactive path of invoke)."""
         prepared = self._prepare(context)
         if prepared is None:
             return {"CANCELLED"}
         engine, path, config = prepared
+        import_worker_modules()
         self._applier = SceneApplier(context.scene, path, config)
+        #: per modal TIMER call: main-thread seconds, and how many steps of each kind it ran
+        self.tick_seconds: list[float] = []
+        self.tick_applied: list[dict[str, int]] = []
         self._job = ReconstructionJob(engine, path, config)
         self._job.start()
         wm = context.window_manager
@@ -369,18 +477,33 @@ class ReconstructModal:
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         start = time.perf_counter()
-        while True:
-            message = self._job.next_message()
-            if message is None:
-                break
-            self._applier.apply(message)
-            if self._applier.done:
-                return self._finish(context)
-            if time.perf_counter() - start > self.tick_budget_s:
-                break
-        context.window_manager.progress_update(100.0 * self._applier.progress)
+        applied: dict[str, int] = {}
+        try:
+            return self._tick(context, start, applied)
+        finally:
+            self.tick_seconds.append(time.perf_counter() - start)
+            self.tick_applied.append(applied)
+
+    def _tick(self, context, start: float, applied: dict[str, int]):
+        """One timer tick: take messages and run their steps until ``tick_budget_s`` is used."""
+        applier = self._applier
+        deadline = start + self.tick_budget_s
+        while not applier.done:
+            if not applier.pending:
+                message = self._job.next_message()
+                if message is None:
+                    break
+                applier.enqueue(message)
+            ran = applier.run_steps(deadline - time.perf_counter(), min_steps=0 if applied else 1)
+            for kind, n in ran.items():
+                applied[kind] = applied.get(kind, 0) + n
+            if applier.pending or time.perf_counter() >= deadline:
+                break  # the budget is used
+        if applier.done:
+            return self._finish(context)
+        context.window_manager.progress_update(100.0 * applier.progress)
         hint = "cancelling ..." if self._job.cancel_requested else "Esc to cancel"
-        self._set_ui(context, True, f"{self._applier.status_text} ({hint})")
+        self._set_ui(context, True, f"{applier.status_text} ({hint})")
         return {"RUNNING_MODAL"}
 
     def _stop_ui(self, context) -> None:

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run the long-sequence check: one N-frame synth room (e.g. 1000) per backend, "
                              "peak memory and ms per keyframe of the first vs the last 10 fragments")
     parser.add_argument("--long-seed", type=int, default=1010, help="seed of the long-sequence room (1010)")
+    parser.add_argument("--ui-ticks", metavar="SEQ", default=None,
+                        help="also measure the Blender add-on's main-thread milliseconds per modal timer tick while "
+                             "it reconstructs SEQ with the real engine (bpy module; e.g. samples/room0)")
     parser.add_argument("--out", metavar="FILE", help="also write the table and the per-scene rows (JSON) here")
 
 
@@ -63,9 +66,20 @@ def run(args: argparse.Namespace) -> int:
             long_rows.append(runner.long_sequence_row(scene, work, backend, args.device))
             print(f"  {backend}: {long_rows[-1]}", flush=True)
         table += ("\n\n" if table else "") + runner.long_sequence_table(long_rows)
+    ui_row = None
+    if args.ui_ticks:
+        from ..bench.ui_ticks import ui_tick_row
+
+        print(f"UI ticks: {args.ui_ticks}", flush=True)
+        ui_row = ui_tick_row(Path(args.ui_ticks), work / "ui_ticks")
+        table += ("\n\n" if table else "") + (
+            "| UI ticks on | ticks | max ms | p95 ms | median ms | ticks over 50 ms | planes | wall s |\n"
+            "|---|---|---|---|---|---|---|---|\n"
+            f"| {Path(args.ui_ticks).name} | {ui_row['ticks']} | {ui_row['max_ms']:.1f} | {ui_row['p95_ms']:.2f} | "
+            f"{ui_row['median_ms']:.2f} | {ui_row['ticks_over_50ms']} | {ui_row['planes']} | {ui_row['wall_s']:.0f} |")
     print()
     print(table)
     if args.out:
         Path(args.out).write_text(json.dumps({"table": table, "rows": [asdict(r) for r in rows],
-                                              "long_rows": long_rows}, indent=1))
+                                              "long_rows": long_rows, "ui_ticks": ui_row}, indent=1))
     return 0
