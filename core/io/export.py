@@ -20,15 +20,6 @@ import numpy as np
 from ..planes import Plane, PlaneMesh
 from .atomic import write_bytes_atomic
 
-#: label thresholds (the defaults of TrackConfig.label_angle_deg / label_min_area_m2):
-#: horizontal = normal within this angle of +-z, vertical = within it of the xy plane, degrees
-LABEL_ANGLE_DEG = 20.0
-#: smallest support area of a floor / ceiling candidate and of a wall, square metres
-LABEL_MIN_AREA_M2 = 1.0
-#: horizontal planes within this height (m) of the lowest floor / highest ceiling candidate share its label
-FLOOR_CEILING_TOLERANCE_M = 0.15
-
-
 # ----------------------------------------------------------------------------- atomic writing
 
 
@@ -157,38 +148,18 @@ def build_meshes(planes: list[Plane], mesh_config: Any = None) -> tuple[list[Pla
 
 # ----------------------------------------------------------------------------- labels
 
-def label_planes(planes: list[Plane], areas_m2: Iterable[float] | None = None, angle_deg: float = LABEL_ANGLE_DEG,
-                 min_area_m2: float = LABEL_MIN_AREA_M2) -> list[str]:
-    """A label per plane: 'floor', 'ceiling', 'wall', 'horizontal' or 'other'.
+def label_planes(planes: list[Plane], areas_m2: Iterable[float] | None = None) -> list[str]:
+    """``core.labels.label_planes`` (the map's rule, with TrackConfig's thresholds) for ``Plane``
+    records; ``areas_m2``: one area per plane (default: the support points' convex hull area)."""
+    from ..config import TrackConfig
+    from ..labels import label_planes as rule
 
-    Assumes normals face the observed (free-space) side, as the geometry backends give them.
-    horizontal / vertical: normal within ``angle_deg`` of +-z / of the xy plane.
-    floor: horizontal, facing up, within FLOOR_CEILING_TOLERANCE_M of the height of the lowest
-    up-facing plane of at least ``min_area_m2``; ceiling: likewise facing down, at the highest;
-    wall: vertical and at least ``min_area_m2``; horizontal: any other horizontal plane; other:
-    the rest. ``areas_m2``: one area per plane (default: the support points' convex hull area).
-    """
     if not planes:
         return []
-    areas = np.array(list(areas_m2) if areas_m2 is not None else [support_hull_area_m2(p) for p in planes], float)
-    normals = np.array([np.asarray(p.normal, float) / np.linalg.norm(p.normal) for p in planes])
-    offsets = np.array([float(p.offset) for p in planes])
-    nz = normals[:, 2]
-    horizontal = np.abs(nz) >= np.cos(np.radians(angle_deg))
-    vertical = np.abs(nz) <= np.sin(np.radians(angle_deg))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        height = np.where(horizontal, -offsets / nz, np.nan)  # z of a horizontal plane
-    up = horizontal & (nz > 0)
-    down = horizontal & (nz < 0)
-    big = areas >= min_area_m2
-    labels = np.where(horizontal, "horizontal", np.where(vertical & big, "wall", "other")).astype(object)
-    if (up & big).any():
-        floor_z = height[up & big].min()
-        labels[up & (height <= floor_z + FLOOR_CEILING_TOLERANCE_M)] = "floor"
-    if (down & big).any():
-        ceil_z = height[down & big].max()
-        labels[down & (height >= ceil_z - FLOOR_CEILING_TOLERANCE_M)] = "ceiling"
-    return [str(x) for x in labels]
+    cfg = TrackConfig()
+    areas = list(areas_m2) if areas_m2 is not None else [support_hull_area_m2(p) for p in planes]
+    return rule([p.normal for p in planes], [p.offset for p in planes], areas, angle_deg=cfg.label_angle_deg,
+                min_area_m2=cfg.label_min_area_m2, wall_min_area_m2=cfg.label_wall_min_area_m2)
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import TrackConfig
+from ..labels import label_planes
 from ..planes import Plane
 from .matching import assign, fragment_voxels, match_cost, overlap_table
 from .voxel_grid import BlockVoxelGrid, pack, unpack, voxel_coords
@@ -121,8 +122,10 @@ class PlaneMap:
     def _labels(self) -> dict[int, str]:
         ids = sorted(self._records)
         recs = [self._records[k] for k in ids]
+        cfg = self.config
         labels = label_planes([r.normal for r in recs], [r.offset for r in recs],
-                              [len(r.keys) * self.voxel_size_m ** 2 for r in recs], self.config)
+                              [len(r.keys) * self.voxel_size_m ** 2 for r in recs], angle_deg=cfg.label_angle_deg,
+                              min_area_m2=cfg.label_min_area_m2, wall_min_area_m2=cfg.label_wall_min_area_m2)
         return dict(zip(ids, labels))
 
     def support_voxels(self, plane_id: int) -> np.ndarray:
@@ -385,7 +388,8 @@ class PlaneMap:
         the floor seen between them). The gap is hidden where a third plane lies in front of it or crosses
         it (up to ``gap_look_front_m``: furniture in front of a wall or on the floor). Mostly hidden and
         hardly seen through: the pieces are one plane. A gap that was simply never observed keeps the
-        pieces apart. Returns absorbed id -> survivor id.
+        pieces apart. Two pieces both labelled floor (or both ceiling) merge without the gap test when
+        ``merge_floor_ceiling_pieces``. Returns absorbed id -> survivor id.
         """
         cfg = self.config
         alias: dict[int, int] = {}
@@ -397,6 +401,7 @@ class PlaneMap:
         cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
         t_behind = np.arange(2.0 * vs, cfg.gap_look_behind_m + 1e-9, vs)
         t_front = np.arange(0.0, cfg.gap_look_front_m + 1e-9, vs)
+        structural = self._labels() if cfg.merge_floor_ceiling_pieces else {}
         queue = list(ids)
         while queue:
             ia = queue.pop(0)
@@ -427,7 +432,9 @@ class PlaneMap:
                 uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
                 dist, near = tree_a.query(uv_b)
                 jb = int(np.argmin(dist))
-                if not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb], t_behind, t_front):
+                floor_or_ceiling = structural.get(ia) in ("floor", "ceiling") and structural.get(rb.id) == structural[ia]
+                if not floor_or_ceiling and not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb],
+                                                                 t_behind, t_front):
                     continue
                 pts = np.concatenate([ra.points, rb.points])
                 wts = np.concatenate([ra.counts, rb.counts])
@@ -498,34 +505,3 @@ def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     u = np.cross(helper, normal)
     u /= np.linalg.norm(u)
     return u, np.cross(normal, u)
-
-
-def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list[float],
-                 config: TrackConfig) -> list[str]:
-    """floor / ceiling / wall / horizontal / other from orientation, height and area (z up).
-
-    floor: facing up, within 0.15 m of the lowest large (>= label_min_area_m2) up-facing plane;
-    ceiling: facing down, within 0.15 m of the highest large down-facing plane; wall: vertical with at
-    least label_wall_min_area_m2; horizontal: other up- or down-facing planes; other: the rest.
-    """
-    if not normals:
-        return []
-    n = np.stack(normals)
-    d = np.asarray(offsets, float)
-    area = np.asarray(areas_m2, float)
-    cos_h = np.cos(np.radians(config.label_angle_deg))
-    sin_v = np.sin(np.radians(config.label_angle_deg))
-    up, down = n[:, 2] > cos_h, n[:, 2] < -cos_h
-    vertical = np.abs(n[:, 2]) < sin_v
-    height = np.where(np.abs(n[:, 2]) > 1e-6, -d / np.where(np.abs(n[:, 2]) > 1e-6, n[:, 2], 1.0), np.nan)
-    large = area >= config.label_min_area_m2
-    labels = np.full(len(n), "other", dtype=object)
-    labels[up | down] = "horizontal"
-    if (up & large).any():
-        floor_h = np.nanmin(height[up & large])
-        labels[up & (height <= floor_h + 0.15)] = "floor"
-    if (down & large).any():
-        ceil_h = np.nanmax(height[down & large])
-        labels[down & (height >= ceil_h - 0.15)] = "ceiling"
-    labels[vertical & (area >= config.label_wall_min_area_m2)] = "wall"
-    return [str(x) for x in labels]
