@@ -81,9 +81,6 @@ class TrackConfig:
     gap_merge_min_voxels: int = 40
     #: ... whose closest support points are at most this far apart, metres
     gap_max_m: float = 3.0
-    #: coplanar pieces of the floor (or of the ceiling) merge whatever lies between them: a room has one
-    #: floor, and the gap under a bed or a sofa is often never observed, so the gap test cannot decide
-    merge_floor_ceiling_pieces: bool = True
     #: ... looking this far behind the gap for a third plane, metres
     gap_look_behind_m: float = 2.0
     #: ... looking this far in front of the gap for an occluding plane, metres

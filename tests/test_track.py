@@ -280,13 +280,8 @@ def test_coplanar_pieces_merge_across_a_hidden_gap_but_not_across_a_seen_through
     pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.75, rng), up)], 1)
     heights = sorted(round(-p.offset / p.normal[2], 2) for p in pm.planes())
     assert heights == [0.0, 0.75, 0.75]
-    # the same gap, never observed (nothing in front, nothing behind): the pieces stay apart ...
-    pm = PlaneMap(VOXEL, TrackConfig(merge_floor_ceiling_pieces=False))
-    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up)], 0)
-    pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
-    assert len(pm) == 2
-    # ... unless both are pieces of the floor (the default): a room has one floor
+    # the same gap, never observed (nothing in front, nothing behind): the pieces stay apart
     pm = PlaneMap(VOXEL, TrackConfig())
     pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up)], 0)
     pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
-    assert len(pm) == 1 and pm.planes()[0].label == "floor"
+    assert len(pm) == 2

@@ -388,8 +388,7 @@ class PlaneMap:
         the floor seen between them). The gap is hidden where a third plane lies in front of it or crosses
         it (up to ``gap_look_front_m``: furniture in front of a wall or on the floor). Mostly hidden and
         hardly seen through: the pieces are one plane. A gap that was simply never observed keeps the
-        pieces apart. Two pieces both labelled floor (or both ceiling) merge without the gap test when
-        ``merge_floor_ceiling_pieces``. Returns absorbed id -> survivor id.
+        pieces apart. Returns absorbed id -> survivor id.
         """
         cfg = self.config
         alias: dict[int, int] = {}
@@ -401,7 +400,6 @@ class PlaneMap:
         cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
         t_behind = np.arange(2.0 * vs, cfg.gap_look_behind_m + 1e-9, vs)
         t_front = np.arange(0.0, cfg.gap_look_front_m + 1e-9, vs)
-        structural = self._labels() if cfg.merge_floor_ceiling_pieces else {}
         queue = list(ids)
         while queue:
             ia = queue.pop(0)
@@ -432,9 +430,7 @@ class PlaneMap:
                 uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
                 dist, near = tree_a.query(uv_b)
                 jb = int(np.argmin(dist))
-                floor_or_ceiling = structural.get(ia) in ("floor", "ceiling") and structural.get(rb.id) == structural[ia]
-                if not floor_or_ceiling and not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb],
-                                                                 t_behind, t_front):
+                if not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb], t_behind, t_front):
                     continue
                 pts = np.concatenate([ra.points, rb.points])
                 wts = np.concatenate([ra.counts, rb.counts])
