@@ -89,7 +89,11 @@ def test_textureless_walls_become_holes_not_wrong_depths():
     quads = room_scene(seed=0, textureless_walls=True)
     poses = line_poses()
     colors, depths, ids, K = render_keyframes(quads, poses)
-    maps = estimate_depth_maps(colors, [K] * len(poses), poses)
+    from planarrecon_blender.core.geometry.mvs import MvsConfig, PlanarFillConfig
+
+    # the plane sweep alone (no piecewise-planar fill): textureless walls stay holes
+    maps = estimate_depth_maps(colors, [K] * len(poses), poses,
+                               config=MvsConfig(planar_fill=PlanarFillConfig(enabled=False)))
     walls = [q.plane_id for q in quads[:6] if abs(q.normal[2]) < 0.1]
     wall_valid, _ = depth_errors(maps, depths, [np.isin(i, walls) for i in ids])
     textured_valid, _ = depth_errors(maps, depths, [~np.isin(i, walls) for i in ids])
@@ -248,3 +252,18 @@ def test_upsampling_keeps_holes_and_edges():
     vals = set(np.unique(up.numpy()).round(6).tolist())
     assert vals <= {0.0, 1.0, 2.0}  # nothing interpolated across the edge or into the hole
     assert (up[:, 24:] == 0).all() and (up[:, :14] == 1.0).all()
+
+
+def test_planar_fill_recovers_textureless_walls_with_right_depths():
+    """The same textureless-wall room with the piecewise-planar fill (the default): wall pixels come
+    back from their textured borders, and what is filled lies on the true surfaces."""
+    quads = room_scene(seed=0, textureless_walls=True)
+    poses = line_poses()
+    colors, depths, ids, K = render_keyframes(quads, poses)
+    maps = estimate_depth_maps(colors, [K] * len(poses), poses)
+    walls = [q.plane_id for q in quads[:6] if abs(q.normal[2]) < 0.1]
+    wall_valid, wall_rel = depth_errors(maps, depths, [np.isin(i, walls) for i in ids])
+    _, rel = depth_errors(maps, depths)
+    assert wall_valid > 0.2           # the sweep alone keeps < 3 % (test above)
+    assert np.mean(wall_rel < 0.05) > 0.9
+    assert np.mean(rel < 0.05) > 0.9

@@ -29,6 +29,10 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError
+from .mvs_planar import (NeighbourView, PlanarFillConfig, apply_fills, colour_gain, cross_check_fills, propagate_fills,
+                         propose_fills, segment_uniform_regions, snap_fill, wall_yaw_from_normals)
+from .mvs_layout import layout_fills, layout_planes
+from .mvs_lines import wall_yaw_from_lines
 from .mvs_sweep import local_std, pixel_rays, projection_terms, refine_argmin, sweep_costs
 
 
@@ -62,12 +66,15 @@ class MvsConfig:
     family_cost_margin: float = 0.02
     #: the wall direction (yaw of one wall normal about world z, degrees); None = estimate per fragment
     wall_yaw_deg: float | None = None
+    #: estimate it from the keyframes' horizontal line segments (core/geometry/mvs_lines.py), falling back
+    #: to the normals of the fronto-parallel stereo depth when the lines show no clear direction
+    wall_yaw_from_lines: bool = True
     #: ZNCC window side, pixels at the working resolution (odd)
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
     best_k_views: int = 2
     #: hypotheses warped at once (memory / speed trade-off; small chunks stay in the CPU caches)
-    chunk_planes: int = 8
+    chunk_planes: int = 2
     #: torch CPU threads during the call (restored afterwards); None = leave torch's setting. One thread is
     #: the robust choice on a small shared CPU: with two threads each short elementwise op waits for both
     #: cores, and any other busy process makes that several times slower than one thread
@@ -85,6 +92,8 @@ class MvsConfig:
     min_consistent_views: int = 1
     #: drop connected valid regions smaller than this many working-resolution pixels
     min_region_px: int = 12
+    #: piecewise-planar densification of the holes (uniform-colour regions), core/geometry/mvs_planar.py
+    planar_fill: PlanarFillConfig = field(default_factory=PlanarFillConfig)
 
 
 @dataclass
@@ -95,12 +104,14 @@ class MvsResult:
     depth_maps: list[np.ndarray]
     #: per keyframe, the indices of the keyframes it was matched against
     neighbours: list[list[int]]
-    #: yaw of the dominant wall normal used for the vertical sweeps, degrees (None = not swept)
+    #: yaw of the dominant wall normal (vertical sweeps, planar fill), degrees (None = unknown, not swept)
     wall_yaw_deg: float | None
     #: True when wall_yaw_deg was estimated from the fragment, False when given or the fallback
     wall_yaw_estimated: bool
     #: wall-clock seconds per stage
     timings_s: dict[str, float] = field(default_factory=dict)
+    #: per keyframe, what the planar densification did (regions, planes, accepted fills, filled pixels)
+    fill_stats: dict[int, dict] = field(default_factory=dict)
 
 
 def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
@@ -322,29 +333,40 @@ def estimate_wall_yaw_deg(depths: list[torch.Tensor], rays: list[torch.Tensor], 
     return float(refined), int(yaw.size)
 
 
-def refine_wall_yaw_deg(points_w: torch.Tensor, yaw_deg: float, search_deg: float = 6.0, step_deg: float = 0.25,
-                        bin_m: float = 0.02, max_points: int = 20000) -> float:
-    """Refine a wall yaw with the point cloud itself: walls are planes, so when the axes are aligned with
-    them the histograms of the horizontal coordinates along the two axes are sharpest (sum of squared
-    bin counts). Normal-based estimates are biased towards the viewing direction by fronto-parallel
-    stereo; this one is not. points_w: (3, N) world points, metres. Returns degrees in [0, 90)."""
-    if points_w.shape[1] < 200:
-        return yaw_deg
-    if points_w.shape[1] > max_points:  # an even subsample is plenty for histograms of 2 cm bins
-        points_w = points_w[:, torch.linspace(0, points_w.shape[1] - 1, max_points, device=points_w.device).long()]
-    cand = torch.arange(-search_deg, search_deg + 1e-9, step_deg, device=points_w.device, dtype=points_w.dtype)
-    th = torch.deg2rad(cand + yaw_deg)
-    xy = points_w[:2] - points_w[:2].mean(1, keepdim=True)
+def _yaw_sharpness(xy: torch.Tensor, cand_deg: torch.Tensor, bin_m: float) -> torch.Tensor:
+    """Sum of squared bin counts of the point coordinates along the two axes turned by each candidate."""
+    th = torch.deg2rad(cand_deg)
     c, s = torch.cos(th)[:, None], torch.sin(th)[:, None]
     coords = torch.stack([c * xy[0] + s * xy[1], -s * xy[0] + c * xy[1]])  # (2, C, N)
     idx = torch.floor(coords / bin_m).long()
     idx = idx - idx.amin(-1, keepdim=True)
     n_bins = int(idx.max()) + 1
-    groups = torch.arange(2 * len(cand), device=idx.device).reshape(2, len(cand), 1)
-    hist = torch.bincount((groups * n_bins + idx).reshape(-1), minlength=2 * len(cand) * n_bins)
-    hist = hist.reshape(2, len(cand), n_bins).to(points_w.dtype)
-    score = (hist * hist).sum(-1).sum(0)
-    best = float(cand[int(torch.argmax(score))]) + yaw_deg
+    groups = torch.arange(2 * len(cand_deg), device=idx.device).reshape(2, len(cand_deg), 1)
+    hist = torch.bincount((groups * n_bins + idx).reshape(-1), minlength=2 * len(cand_deg) * n_bins)
+    hist = hist.reshape(2, len(cand_deg), n_bins).to(xy.dtype)
+    return (hist * hist).sum(-1).sum(0)
+
+
+def refine_wall_yaw_deg(points_w: torch.Tensor, yaw_deg: float, search_deg: float = 45.0, step_deg: float = 0.25,
+                        bin_m: float = 0.02, max_points: int = 20000) -> float:
+    """Refine a wall yaw with the point cloud itself: walls are planes, so when the axes are aligned with
+    them the histograms of the horizontal coordinates along the two axes are sharpest (sum of squared
+    bin counts). Normal-based estimates are biased towards the viewing direction by fronto-parallel
+    stereo (by 10 degrees and more); this one is not. Searches +-search_deg around yaw_deg in 1-degree
+    steps, then +-1.5 degrees around the best in step_deg steps. points_w: (3, N) world points, metres.
+    Returns degrees in [0, 90)."""
+    if points_w.shape[1] < 200:
+        return yaw_deg
+    if points_w.shape[1] > max_points:  # an even subsample is plenty for histograms of 2 cm bins
+        points_w = points_w[:, torch.linspace(0, points_w.shape[1] - 1, max_points, device=points_w.device).long()]
+    xy = points_w[:2] - points_w[:2].mean(1, keepdim=True)
+    dev, dt = points_w.device, points_w.dtype
+    coarse_step = max(step_deg, 1.0)
+    cand = torch.arange(-search_deg, search_deg + 1e-9, coarse_step, device=dev, dtype=dt) + yaw_deg
+    best = float(cand[int(torch.argmax(_yaw_sharpness(xy, cand, bin_m)))])
+    if coarse_step > step_deg:
+        cand = torch.arange(-1.5, 1.5 + 1e-9, step_deg, device=dev, dtype=dt) + best
+        best = float(cand[int(torch.argmax(_yaw_sharpness(xy, cand, bin_m)))])
     return best % 90.0
 
 
@@ -498,17 +520,20 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     # dominant wall direction
     t0 = time.perf_counter()
     yaw_deg, yaw_estimated = cfg.wall_yaw_deg, False
-    if cfg.sweep_vertical and yaw_deg is None:
+    yaw_from_lines = False
+    if yaw_deg is None and cfg.wall_yaw_from_lines:
+        yaw_deg, _ = wall_yaw_from_lines([colors[r] for r in refs], [Ks_in[r] for r in refs],
+                                         [poses_in[r] for r in refs])
+        yaw_estimated = yaw_from_lines = yaw_deg is not None
+    if yaw_deg is None and (cfg.sweep_vertical or cfg.planar_fill.enabled):
         fronto = [_photometric_filter(best[r], std[r], cfg, min_d, max_d) for r in refs]
         yaw_deg, _ = estimate_wall_yaw_deg(fronto, [rays[r] for r in refs], [Tt[r] for r in refs], h, w)
         yaw_estimated = yaw_deg is not None
         if yaw_estimated:
             pts = torch.cat([_world_points(d, rays[r], Tt[r])[:, d > 0] for d, r in zip(fronto, refs)], 1)
             yaw_deg = refine_wall_yaw_deg(pts, yaw_deg)
-        if yaw_deg is None:
-            yaw_deg = 0.0  # fall back to the world axes
-    if not cfg.sweep_vertical:
-        yaw_deg = None
+    if yaw_deg is None and cfg.sweep_vertical:
+        yaw_deg = 0.0  # fall back to the world axes
     timings["wall_direction"] = time.perf_counter() - t0
 
     # pass 2: horizontal and vertical plane families
@@ -516,7 +541,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     normals_w = []
     if cfg.sweep_horizontal:
         normals_w.append((0.0, 0.0, 1.0))
-    if yaw_deg is not None:
+    if yaw_deg is not None and cfg.sweep_vertical:
         a = math.radians(yaw_deg)
         normals_w += [(math.cos(a), math.sin(a), 0.0), (-math.sin(a), math.cos(a), 0.0)]
     for r in refs:
@@ -538,14 +563,103 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         raw[r] = _photometric_filter(best[r], std[r], cfg, min_d, max_d)
     consistent = geometric_consistency(raw, Kt, Tt, rays, neighbours, h, w, cfg.consistency_rel_tol,
                                        cfg.min_consistent_views)
+    sparse = {r: _remove_small_regions(consistent[r].reshape(h, w).cpu().numpy(), cfg.min_region_px)
+              for r in refs}
+    timings["filter"] = time.perf_counter() - t0
+
+    # piecewise-planar densification of the holes
+    t0 = time.perf_counter()
+    dense = dict(sparse)
+    fill_stats = {}
+    if cfg.planar_fill.enabled:
+        dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
+                                         yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
+                                         cfg.planar_fill)
+    timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
         if not neighbours[r]:
             out.append(zeros[r])
             continue
-        d = consistent[r].reshape(h, w)
-        d = torch.from_numpy(_remove_small_regions(d.cpu().numpy(), cfg.min_region_px)).to(dev)
+        d = torch.from_numpy(dense[r]).to(dev)
         out.append(upsample_depth(d, H0, W0).cpu().numpy().astype(np.float32))
-    timings["filter"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    return MvsResult(out, neighbours, yaw_deg, yaw_estimated, timings)
+    return MvsResult(out, neighbours, yaw_deg, yaw_estimated, timings, fill_stats)
+
+
+def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
+    """Unit room directions in the world: z, and the two wall normals when the wall yaw is known."""
+    axes = [(0.0, 0.0, 1.0)]
+    if yaw_deg is not None:
+        a = math.radians(yaw_deg)
+        axes += [(math.cos(a), math.sin(a), 0.0), (-math.sin(a), math.cos(a), 0.0)]
+    return np.array(axes)
+
+
+def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[int]], refs: list[int],
+                 Ks_w: list[np.ndarray], poses: list[np.ndarray], rays: list[torch.Tensor],
+                 yaw_deg: float | None, yaw_trusted: bool, h: int, w: int, min_d: float, max_d: float,
+                 cfg: PlanarFillConfig) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+    """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
+    rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
+    from the stereo normals, it is first re-estimated from the vertical region planes), planes
+    propagated across shared edges, each checked against the stereo neighbours (photometric, free space
+    of their stereo depth), then against their filled maps."""
+    used = sorted({i for r in refs for i in [r, *neighbours[r]]})
+    rgb = {i: cv2.resize(np.ascontiguousarray(colors[i]), (w, h), interpolation=cv2.INTER_AREA)
+           if colors[i].shape[:2] != (h, w) else np.ascontiguousarray(colors[i]) for i in used}
+    rgb_f = {i: rgb[i].astype(np.float32) for i in used}
+    rays_np = {r: rays[r].cpu().numpy().astype(np.float64) for r in refs}
+    zeros = np.zeros((h, w), np.float32)
+    up_w = np.array([0.0, 0.0, 1.0])
+
+    def views_of(r: int, depths: dict[int, np.ndarray]) -> list[NeighbourView]:
+        return [NeighbourView(rgb_f[s], depths.get(s, zeros), Ks_w[s], np.linalg.inv(poses[s]) @ poses[r],
+                              np.ones(3, np.float32)) for s in neighbours[r]]
+
+    fills, stats, labels, views = {}, {}, {}, {}
+    axes_w = _dominant_axes_world(yaw_deg if yaw_trusted else None)
+    for r in refs:  # region planes (without a trusted wall direction only horizontal normals snap)
+        views[r] = views_of(r, sparse)
+        for view in views[r]:
+            view.gain = colour_gain(rgb_f[r], sparse[r], rays_np[r], view, h, w)
+        R = poses[r][:3, :3]
+        labels[r], _ = segment_uniform_regions(rgb[r], cfg)
+        fills[r], stats[r] = propose_fills(sparse[r], rgb[r], rays_np[r], views[r], cfg, min_depth_m=min_d,
+                                           max_depth_m=max_d, up_cam=R.T @ up_w, axes_cam=axes_w @ R,
+                                           seed=r, labels=labels[r])
+    fill_yaw = yaw_deg
+    if not yaw_trusted:
+        normals = [poses[r][:3, :3] @ f.normal_cam for r in refs for f in fills[r]]
+        weights = [len(f.pixels) for r in refs for f in fills[r]]
+        from_fills = wall_yaw_from_normals(np.array(normals).reshape(-1, 3), np.array(weights, float),
+                                           min_weight=0.02 * h * w)
+        fill_yaw = from_fills if from_fills is not None else yaw_deg
+    axes_w = _dominant_axes_world(fill_yaw)
+    for r in refs:  # snap, then propagate across the regions' shared edges
+        R = poses[r][:3, :3]
+        axes_cam = axes_w @ R
+        fills[r] = [snap_fill(f, rays_np[r], axes_cam, cfg, min_d, max_d) for f in fills[r]]
+        more, st = propagate_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], cfg,
+                                   min_depth_m=min_d, max_depth_m=max_d, up_cam=R.T @ up_w, axes_cam=axes_cam)
+        fills[r] += more
+        stats[r].update(st)
+        stats[r]["wall_yaw_deg"] = fill_yaw
+    if cfg.layout:  # the room's bounding planes over the whole fragment fill what is left
+        pts = [((poses[r][:3, :3] @ (rays_np[r] * sparse[r].reshape(1, -1))).T + poses[r][:3, 3])[sparse[r].reshape(-1) > 0]
+               for r in refs]
+        room = layout_planes(fills, {r: poses[r] for r in refs}, axes_w, h * w, cfg,
+                             points_w=np.concatenate(pts) if pts else None)
+        for r in refs:
+            more, st = layout_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], poses[r], room,
+                                    cfg, min_depth_m=min_d, max_depth_m=max_d)
+            fills[r] += more
+            stats[r].update(st)
+    first = {r: apply_fills(sparse[r], fills[r]) for r in refs}
+    dense = {}
+    for r in refs:
+        kept = cross_check_fills(fills[r], rays_np[r], views_of(r, first), h, w, cfg)
+        stats[r]["cross_checked"] = len(kept)
+        dense[r] = apply_fills(sparse[r], kept)
+        stats[r]["filled_px"] = int(((dense[r] > 0) & (sparse[r] <= 0)).sum())
+    return dense, stats

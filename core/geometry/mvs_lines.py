@@ -1,0 +1,95 @@
+"""Dominant wall direction of a fragment from image line segments (vanishing directions).
+
+Rooms are mostly Manhattan: the horizontal edges of walls, floor, ceiling, tiles, windows and furniture run
+along two perpendicular horizontal directions. With the world's up axis known (z-up poses), every image
+segment that is not vertical in 3D back-projects, if horizontal, to a unique world direction: the
+intersection of its interpretation plane (through the camera centre and the segment) with the
+horizontal plane. The yaws of those directions, folded modulo 90 degrees and weighted by segment length,
+peak at the wall direction. Line segments exist even on textureless walls (their edges and corners), so
+this works where stereo depth is sparse, and it needs no depth at all.
+
+Units: degrees for yaw (of a wall normal about world z, in [0, 90)); pixels for segments. Poses are 4x4
+camera-to-world with OpenCV camera axes in the z-up world.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+
+def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, width_px: int = 320,
+                         min_length_px: float = 8.0, vertical_tol_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Yaws (degrees, [0, 90)) of the world directions of an image's line segments taken as horizontal,
+    and the segments' lengths (pixels at the input size) as weights.
+
+    color: HxWx3 uint8 RGB; K: its 3x3 intrinsics; pose: 4x4 camera-to-world. Segments come from OpenCV's
+    LSD on a width_px-wide grey copy (segments shorter than min_length_px there are dropped); segments pointing at the vertical vanishing point (within
+    vertical_tol_deg) are left out (vertical in 3D, they say nothing about the yaw)."""
+    gray = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2GRAY)
+    scale = min(1.0, width_px / gray.shape[1])
+    if scale < 1.0:
+        gray = cv2.resize(gray, (width_px, max(8, int(round(gray.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
+    lines = cv2.createLineSegmentDetector().detect(gray)[0]
+    if lines is None or not len(lines):
+        return np.zeros(0), np.zeros(0)
+    # LSD puts pixel centres at integer coordinates, this project at +0.5; then back to the input size
+    seg = (lines.reshape(-1, 4).astype(np.float64) + 0.5) / scale
+    a, b = seg[:, :2], seg[:, 2:]
+    length = np.linalg.norm(b - a, axis=1)
+    keep = length * scale >= min_length_px
+    K_inv = np.linalg.inv(K)
+    R = np.asarray(pose, float)[:3, :3]
+    ra = np.c_[a, np.ones(len(a))] @ K_inv.T
+    rb = np.c_[b, np.ones(len(b))] @ K_inv.T
+    m_world = np.cross(ra, rb) @ R.T  # interpretation-plane normals in the world
+    m_world /= np.maximum(np.linalg.norm(m_world, axis=1, keepdims=True), 1e-12)
+    # vertical in 3D: the segment points at the image of the vertical vanishing point
+    vz = K @ (R.T @ np.array([0.0, 0.0, 1.0]))
+    mid = 0.5 * (a + b)
+    direction = (b - a) / np.maximum(length[:, None], 1e-9)
+    if abs(vz[2]) > 1e-9 * np.linalg.norm(vz):
+        to_vp = vz[:2] / vz[2] - mid
+    else:
+        to_vp = np.repeat(vz[None, :2], len(mid), 0)
+    to_vp /= np.maximum(np.linalg.norm(to_vp, axis=1, keepdims=True), 1e-9)
+    keep &= np.abs((direction * to_vp).sum(1)) < math.cos(math.radians(vertical_tol_deg))
+    d = np.cross(m_world, np.array([0.0, 0.0, 1.0]))  # the horizontal direction in the interpretation plane
+    dn = np.linalg.norm(d, axis=1)
+    keep &= dn > 0.5  # a plane nearly horizontal itself (a segment at the horizon) has no stable direction
+    d = d[keep] / dn[keep, None]
+    yaw = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 90.0
+    return yaw, length[keep]
+
+
+def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
+                        min_peak_ratio: float = 8.0, min_weight_px: float = 400.0) -> tuple[float | None, float]:
+    """Dominant wall yaw (degrees, [0, 90)) of keyframes from their horizontal line directions.
+
+    The length-weighted yaw histogram (1-degree bins, circular, lightly smoothed) must peak at
+    min_peak_ratio times its median and gather min_weight_px of segment length within +-3 degrees;
+    the peak is refined by the weighted mean there. Returns (yaw or None, peak / median)."""
+    yaws, weights = [], []
+    for color, K, T in zip(colors, Ks, poses):
+        if not np.all(np.isfinite(T)):
+            continue
+        y, w = horizontal_line_yaws(color, np.asarray(K, float), np.asarray(T, float))
+        yaws.append(y)
+        weights.append(w)
+    if not yaws:
+        return None, 0.0
+    yaw, wt = np.concatenate(yaws), np.concatenate(weights)
+    if wt.sum() <= 0:
+        return None, 0.0
+    hist = np.bincount(np.floor(yaw).astype(int) % 90, weights=wt, minlength=90)
+    kernel = np.exp(-0.5 * (np.arange(-3, 4) / 1.0) ** 2)
+    smooth = np.array([np.dot(kernel, np.take(hist, np.arange(i - 3, i + 4), mode="wrap")) for i in range(90)])
+    peak = int(np.argmax(smooth))
+    ratio = float(smooth[peak] / max(np.median(smooth), 1e-9))
+    diff = (yaw - (peak + 0.5) + 45.0) % 90.0 - 45.0
+    near = np.abs(diff) < 3.0
+    if ratio < min_peak_ratio or wt[near].sum() < min_weight_px:
+        return None, ratio
+    return float((peak + 0.5 + np.average(diff[near], weights=wt[near])) % 90.0), ratio
