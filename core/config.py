@@ -169,7 +169,8 @@ class ReconConfig:
     fragment_keyframes: int = 9
     #: finest voxel size, metres
     voxel_size_m: float = 0.04
-    #: depth range of the fragment volume, metres; None = 3.0 for RGB-only backends, 5.0 for depth input (a structured-light sensor's working range)
+    #: depth range of the fragment volume, metres; None = 5.0 for depth input (a structured-light sensor's working range),
+    #: 6.0 for the mvs backend (its planar densification recovers far textureless walls), 3.0 for neural
     max_depth_m: float | None = None
     #: TSDF truncation distance, in voxels (the paper's 3 voxels = 12 cm at 4 cm)
     tsdf_truncation_voxels: float = 3.0
@@ -183,7 +184,7 @@ class ReconConfig:
         """The volume's depth range for a backend ('depth', 'mvs' or 'neural')."""
         if self.max_depth_m is not None:
             return float(self.max_depth_m)
-        return 5.0 if backend == "depth" else 3.0
+        return {"depth": 5.0, "mvs": 6.0}.get(backend, 3.0)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -267,3 +267,145 @@ def test_planar_fill_recovers_textureless_walls_with_right_depths():
     assert wall_valid > 0.2           # the sweep alone keeps < 3 % (test above)
     assert np.mean(wall_rel < 0.05) > 0.9
     assert np.mean(rel < 0.05) > 0.9
+
+
+# ----------------------------------------------------------------------------------------------------------
+# piecewise-planar densification (core/geometry/mvs_planar.py, mvs_layout.py) and line-based wall yaw
+
+
+def _bordered_wall(border_m: float = 0.4):
+    """A 4 m x 2.5 m wall at y = 3 facing the cameras: textured border, uniform grey inside."""
+    from tests.scenes import Quad, noise_texture
+
+    rng = np.random.default_rng(5)
+    tex = noise_texture(4.0, 2.5, rng)
+    b = int(border_m * 100)
+    tex[b:-b, b:-b] = 150
+    return Quad(1, np.array([0.0, 3.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), 4.0, 2.5, tex)
+
+
+def _fill_setup(width=160, height=120):
+    """Reference and neighbour views of the bordered wall; 'stereo' depth only where the image is textured."""
+    import cv2
+
+    from planarrecon_blender.core.geometry.mvs_planar import NeighbourView
+
+    wall = _bordered_wall()
+    K = intrinsics(width, height)
+    poses = [look_at(np.array([2.0 + dx, 0.2, 1.25]), np.array([2.0 + dx, 3.0, 1.25])) for dx in (0.0, 0.3)]
+    out = [render([wall], K, T, width, height) for T in poses]
+    colors = [o[0] for o in out]
+
+    def textured(c):
+        g = cv2.cvtColor(c, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        mu = cv2.blur(g, (5, 5))
+        return np.sqrt(np.maximum(cv2.blur(g * g, (5, 5)) - mu * mu, 0)) > 2.0
+
+    sparse = [np.where(textured(c), o[1], 0).astype(np.float32) for c, o in zip(colors, out)]
+    rays = sweep.pixel_rays(torch.tensor(K, dtype=torch.float32), height, width).numpy().astype(np.float64)
+    R = poses[0][:3, :3]
+    up_cam = R.T @ np.array([0.0, 0.0, 1.0])
+    axes_cam = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]) @ R
+    view = NeighbourView(colors[1].astype(np.float32), sparse[1], K, np.linalg.inv(poses[1]) @ poses[0],
+                         np.ones(3, np.float32))
+    return dict(colors=colors, depth=[o[1] for o in out], sparse=sparse, rays=rays, up_cam=up_cam,
+                axes_cam=axes_cam, view=view, K=K)
+
+
+def test_textureless_wall_with_textured_border_is_filled_at_the_right_depth():
+    from planarrecon_blender.core.geometry import mvs_planar as planar
+
+    s = _fill_setup()
+    hole = (s["sparse"][0] <= 0) & (s["depth"][0] > 0)
+    assert hole.mean() > 0.3  # the uniform inside has no stereo depth
+    fills, stats = planar.propose_fills(s["sparse"][0], s["colors"][0], s["rays"], [s["view"]],
+                                        planar.PlanarFillConfig(), min_depth_m=0.3, max_depth_m=6.0,
+                                        up_cam=s["up_cam"], axes_cam=s["axes_cam"])
+    dense = planar.apply_fills(s["sparse"][0], fills)
+    filled = hole & (dense > 0)
+    assert filled.sum() > 0.8 * hole.sum()
+    rel = np.abs(dense[filled] - s["depth"][0][filled]) / s["depth"][0][filled]
+    assert np.median(rel) < 0.005 and np.mean(rel < 0.02) > 0.98
+    assert all(abs(abs(f.normal_cam @ s["axes_cam"][1]) - 1.0) < 1e-9 for f in fills)  # snapped onto the wall axis
+
+
+def test_fill_that_hides_what_a_neighbour_sees_is_dropped():
+    """The same wall, but the neighbour's stereo sees 1.5 m behind its uniform inside (an opening, not a
+    wall): filling it would hide those measurements, so nothing is filled there."""
+    from planarrecon_blender.core.geometry import mvs_planar as planar
+
+    s = _fill_setup()
+    seen_through = (s["view"].depth <= 0) & (np.arange(160)[None] % 3 == 0)  # a sparse set of far points
+    s["view"].depth = np.where(seen_through, 4.5, s["view"].depth).astype(np.float32)
+    fills, _ = planar.propose_fills(s["sparse"][0], s["colors"][0], s["rays"], [s["view"]],
+                                    planar.PlanarFillConfig(), min_depth_m=0.3, max_depth_m=6.0,
+                                    up_cam=s["up_cam"], axes_cam=s["axes_cam"])
+    dense = planar.apply_fills(s["sparse"][0], fills)
+    hole = (s["sparse"][0] <= 0) & (s["depth"][0] > 0)
+    assert (hole & (dense > 0)).sum() < 0.05 * hole.sum()
+
+
+def test_one_edge_does_not_fix_a_plane():
+    """Points of a single 3D line (a wall's edge) fit many planes: no plane is accepted; an L of two edges
+    fixes one."""
+    from planarrecon_blender.core.geometry import mvs_planar as planar
+
+    rng = np.random.default_rng(0)
+    K = intrinsics(160, 120)
+    t = rng.uniform(-1.0, 1.0, 200)
+    line = np.stack([t, np.full_like(t, -0.8), np.full_like(t, 3.0)], 1)       # a horizontal edge at z = 3
+    corner = np.stack([np.full_like(t, 1.0), t * 0.8, np.full_like(t, 3.0)], 1)  # a vertical edge on the same plane
+    up = np.array([0.0, -1.0, 0.0])
+    axes = np.array([up, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    cfg = planar.PlanarFillConfig()
+
+    def pix(P):
+        p = P @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    assert planar.ransac_planes(line, pix(line), np.ones(len(line), bool), cfg, rng, up, axes) == []
+    both = np.concatenate([line, corner])
+    planes = planar.ransac_planes(both, pix(both), np.ones(len(both), bool), cfg, rng, up, axes)
+    assert len(planes) == 1
+    assert abs(abs(planes[0].normal_cam[2]) - 1.0) < 1e-6 and abs(abs(planes[0].offset_m) - 3.0) < 0.01
+
+
+def test_layout_takes_the_farthest_planes_beyond_the_cameras():
+    from planarrecon_blender.core.geometry import mvs_layout as layout
+    from planarrecon_blender.core.geometry.mvs_planar import Fill, PlanarFillConfig
+
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, 0.0, 1.5]  # world = camera axes shifted up; only the centres matter here
+    px = np.arange(1000)
+
+    def fill(n_w, coord):  # a plane n_w . X = coord in the world, given in this camera's frame
+        n_w = np.asarray(n_w, float)
+        return Fill(px, np.ones(1000, np.float32), n_w, float(-(coord - n_w @ pose[:3, 3])))
+
+    fills = {0: [fill([0, 0, 1], 0.0), fill([0, 0, 1], 0.7),  # floor and a table top below the camera
+                 fill([1, 0, 0], 2.0), fill([1, 0, 0], 3.0),  # a cabinet front, then the wall behind it
+                 fill([0, 0, 1], 1.6)]}                        # above the camera but too close to be a ceiling
+    axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    planes = layout.layout_planes(fills, {0: pose}, axes, 20000, PlanarFillConfig())
+    got = sorted((tuple(np.round(n, 3)), round(d, 3)) for n, d in planes)
+    # floor z = 0 (normal up, towards the camera) and wall x = 3 (normal -x); no ceiling
+    assert got == sorted([((0.0, 0.0, 1.0), 0.0), ((-1.0, -0.0, -0.0), 3.0)])
+
+
+def test_wall_yaw_from_lines_follows_a_turned_world():
+    """Uniform room surfaces (their edges are the straight lines) and a textured table; the world turned
+    by 25 degrees turns the estimate with it. Noise textures alone give no direction (None)."""
+    from planarrecon_blender.core.geometry.mvs_lines import wall_yaw_from_lines
+
+    poses = line_poses(3)
+    noisy, _, _, K = render_keyframes(room_scene(seed=0), poses)
+    assert wall_yaw_from_lines(noisy, [K] * 3, poses)[0] is None
+    quads = room_scene(seed=0, textureless_walls=True)
+    for q in quads[:6]:
+        q.texture[:] = q.texture.reshape(-1, 3).mean(0).astype(np.uint8)
+    colors, _, _, K = render_keyframes(quads, poses)
+    yaw0, _ = wall_yaw_from_lines(colors, [K] * 3, poses)
+    turned = [yaw_transform(25.0) @ P for P in poses]
+    yaw25, _ = wall_yaw_from_lines(colors, [K] * 3, turned)
+    assert yaw0 is not None and abs((yaw0 + 45.0) % 90.0 - 45.0) < 1.0
+    assert yaw25 is not None and abs((yaw25 - 25.0 + 45.0) % 90.0 - 45.0) < 1.0

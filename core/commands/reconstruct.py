@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="read only the first N frames")
     parser.add_argument("--voxel-size", type=float, default=None, metavar="M", help="finest voxel size, metres (0.04)")
     parser.add_argument("--max-depth", type=float, default=None, metavar="M",
-                        help="depth range of the fragment volume, metres (default 5.0 with depth, 3.0 RGB-only)")
+                        help="depth range of the fragment volume, metres (default 5.0 with depth, 6.0 for mvs, 3.0 for neural)")
     parser.add_argument("--keyframe-translation", type=float, default=None, metavar="M",
                         help="keyframe after moving this far, metres (0.1)")
     parser.add_argument("--keyframe-rotation", type=float, default=None, metavar="DEG",

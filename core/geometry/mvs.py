@@ -5,13 +5,17 @@ it through families of planes (Collins 1996; Gallup et al. 2007, "Real-time plan
 multiple sweeping directions"):
   - fronto-parallel planes of the reference camera, sampled uniformly in inverse depth,
   - horizontal planes z = const of the z-up world (floor, tables, ceiling),
-  - vertical planes along the two dominant wall directions (estimated per fragment from the normals of
-    the fronto-parallel pass, falling back to the world axes).
+  - vertical planes along the two dominant wall directions (estimated per fragment from the keyframes'
+    horizontal line segments, core/geometry/mvs_lines.py; else from the normals of the fronto-parallel
+    pass and the sharpness of the point histograms; else the world axes).
 The matching cost is 1 - ZNCC over a small window (box filters), aggregated over the neighbours as the
 mean of the best k. Per pixel the best hypothesis over all families is refined with a parabola in
 inverse depth; pixels with weak texture, a high cost or an ambiguous cost curve are dropped, and the
 survivors must agree with the depth maps of their neighbours (multi-view geometric consistency).
-Textureless surfaces therefore come back as holes (depth 0), not as wrong depths.
+Textureless surfaces therefore come back from the sweep as holes (depth 0), not as wrong depths; the
+piecewise-planar densification (core/geometry/mvs_planar.py, mvs_layout.py) then fills uniform-colour
+regions with planes fitted to their textured rims, propagated across shared edges, or the room's
+bounding planes, each fill checked against the neighbour keyframes.
 
 Units and frames: metres; depth along the camera z axis; poses 4x4 camera-to-world with OpenCV camera
 axes in the z-up world. Pixel (row i, column j) has its centre at image coordinates (j + 0.5, i + 0.5).
@@ -603,8 +607,9 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
-    propagated across shared edges, each checked against the stereo neighbours (photometric, free space
-    of their stereo depth), then against their filled maps."""
+    propagated across shared edges, then the fragment's room-bounding planes (core/geometry/mvs_layout.py)
+    in what is left; each fill checked against the stereo neighbours (photometric, free space of their
+    stereo depth), then against their filled maps."""
     used = sorted({i for r in refs for i in [r, *neighbours[r]]})
     rgb = {i: cv2.resize(np.ascontiguousarray(colors[i]), (w, h), interpolation=cv2.INTER_AREA)
            if colors[i].shape[:2] != (h, w) else np.ascontiguousarray(colors[i]) for i in used}
@@ -646,8 +651,11 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         stats[r].update(st)
         stats[r]["wall_yaw_deg"] = fill_yaw
     if cfg.layout:  # the room's bounding planes over the whole fragment fill what is left
-        pts = [((poses[r][:3, :3] @ (rays_np[r] * sparse[r].reshape(1, -1))).T + poses[r][:3, 3])[sparse[r].reshape(-1) > 0]
-               for r in refs]
+        pts = []
+        for r in refs:
+            valid = sparse[r].reshape(-1) > 0
+            cam = rays_np[r][:, valid] * sparse[r].reshape(-1)[valid]
+            pts.append((poses[r][:3, :3] @ cam).T + poses[r][:3, 3])
         room = layout_planes(fills, {r: poses[r] for r in refs}, axes_w, h * w, cfg,
                              points_w=np.concatenate(pts) if pts else None)
         for r in refs:

@@ -26,8 +26,9 @@ def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, 
     and the segments' lengths (pixels at the input size) as weights.
 
     color: HxWx3 uint8 RGB; K: its 3x3 intrinsics; pose: 4x4 camera-to-world. Segments come from OpenCV's
-    LSD on a width_px-wide grey copy (segments shorter than min_length_px there are dropped); segments pointing at the vertical vanishing point (within
-    vertical_tol_deg) are left out (vertical in 3D, they say nothing about the yaw)."""
+    LSD on a width_px-wide grey copy (segments shorter than min_length_px there are dropped); segments
+    pointing at the vertical vanishing point (within vertical_tol_deg) are left out (vertical in 3D, they
+    say nothing about the yaw)."""
     gray = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2GRAY)
     scale = min(1.0, width_px / gray.shape[1])
     if scale < 1.0:

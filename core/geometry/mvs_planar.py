@@ -3,20 +3,29 @@
 Plane-sweep stereo keeps depth only where the image has texture, so uniformly coloured walls, floors and
 ceilings come back as holes whose rims (the region's textured borders, corners, contacts with furniture)
 do have depth. Per keyframe at the working resolution:
-  1. regions of near-uniform colour: mean-shift filtering, Canny edges on its L*a*b* channels, 4-connected
-     components of the non-edge pixels; only regions of a sizeable area are densified;
-  2. planes per region: RANSAC in 3D on the kept depths inside the region and on a thin ring around it,
-     sequentially (a region may span two surfaces of one colour, e.g. a wall and the ceiling); a plane is
-     accepted with enough inliers spread in two image directions (a single edge, whose points are
-     collinear, does not fix a plane); normals within a few degrees of a dominant room direction (world z,
-     the wall directions) are snapped to it;
-  3. fill: inside the region and the (slightly grown) convex hull of a plane's inliers, the ray-plane
-     depth; where several planes of a region compete, the nearest (room walls, floor and ceiling meet at
-     concave edges, seen from inside the nearest plane is the visible one);
-  4. check against the neighbour keyframes: warped under the plane, the filled pixels must show the
-     same colour in a neighbour (colour difference, which works on uniform colour; per-view gains from
-     the stereo matches), and must not hide what a neighbour's stereo saw behind them (free space).
-     A fill that fails is dropped; pixels that hide a neighbour's measurement are dropped in any case.
+  1. regions of near-uniform colour (segment_uniform_regions): mean-shift filtering, Canny edges on its
+     L*a*b* channels, 4-connected components of the non-edge pixels; only sizeable regions are densified;
+  2. region planes (propose_fills): robust fits to the kept depths inside the region and on a thin ring
+     around it, sequentially (a region may span several surfaces of one colour, e.g. two walls and the
+     ceiling). With the world's up axis known, horizontal and vertical planes are fitted with that
+     constraint; a plane needs enough inliers spread in two image directions (one edge, whose points are
+     collinear, does not fix a plane); normals near a dominant room direction snap onto it, and planes off
+     those directions must rest on the region's own texture. The fill covers the region's holes within
+     the (slightly grown) convex hull of the plane's inliers; where several planes of a region compete,
+     the nearest wins (room walls, floor and ceiling meet at concave edges: seen from inside, the nearest
+     plane is the visible one);
+  3. propagation (propagate_fills): the edge a remaining hole shares with a filled plane of another
+     region is where the two planes meet (a ceiling's edge with a wall is a horizontal image line that
+     stereo from sideways motion cannot match); the edge pixels' rays cut with the filled plane give points
+     of the hole's plane, which is horizontal or vertical along the room's directions. Such a plane must
+     hide nothing: depths in and around the hole may lie in front of it (furniture), few behind it;
+  4. every fill is checked against the neighbour keyframes (check_fill): warped under the plane, the
+     filled pixels must show the same colour in a neighbour (a colour difference, which works on uniform
+     colour; per-view gains from the stereo matches), and must not hide what a neighbour's stereo saw
+     behind them (free space); pixels that hide a neighbour's measurement are dropped in any case. After
+     all keyframes are filled, fills that hide much of a neighbour's filled map are dropped
+     (cross_check_fills).
+core/geometry/mvs_layout.py adds a fragment-level stage between 3 and 4 (the room's bounding planes).
 
 Units and frames: metres, camera z depth; poses 4x4 camera-to-world with OpenCV camera axes in the z-up
 world; pixel (row i, column j) has its centre at image coordinates (j + 0.5, i + 0.5).
@@ -77,9 +86,6 @@ class PlanarFillConfig:
     snap_angle_deg: float = 8.0
     #: the fill reaches this many pixels beyond the convex hull of a plane's inliers
     hull_margin_px: int = 3
-    #: ... also for planes along the room's directions (False: those fill their whole region, where they
-    #: are the nearest of its planes)
-    hull_for_room_planes: bool = True
     #: do not fill where the ray meets the plane at a grazing angle (|cos| below this)
     min_ray_cosine: float = 0.12
     #: a filled pixel is photo-consistent when its mean absolute colour difference to a neighbour's warped
@@ -110,8 +116,6 @@ class PlanarFillConfig:
     max_rim_behind_fraction: float = 0.15
     max_rim_behind_px: int = 3
     rim_behind_rel_tol: float = 0.04
-    #: the same test for the planes fitted to a region (its rim and interior depths)
-    rim_check_region_planes: bool = False
     #: room-layout stage (core/geometry/mvs_layout.py): the fragment's bounding planes fill what is left
     layout: bool = True
     #: planes within this distance along their axis form one cluster, metres
@@ -138,8 +142,6 @@ class RegionPlane:
     offset_m: float
     inlier_pix: np.ndarray  # (M, 2) pixel centres (x, y) of the inliers
 
-
-_DEBUG = False  # print the propagation's decisions (development aid)
 
 # ----------------------------------------------------------------------------------------------------------
 # segmentation
@@ -482,11 +484,6 @@ class Fill:
     source: str = "region"
 
 
-def _is_room_plane(normal_cam: np.ndarray, axes_cam: np.ndarray | None) -> bool:
-    """True when the normal is one of the dominant room directions (it was snapped onto it)."""
-    return axes_cam is not None and bool(np.any(np.abs(axes_cam @ normal_cam) > 1.0 - 1e-9))
-
-
 def _hides_little(normal_cam: np.ndarray, offset_m: float, pixels: np.ndarray, depth_flat: np.ndarray,
                   rays: np.ndarray, cfg: PlanarFillConfig) -> bool:
     """True when few of the depths (> 0) at `pixels` lie behind the plane: at most max_rim_behind_px or
@@ -497,8 +494,6 @@ def _hides_little(normal_cam: np.ndarray, offset_m: float, pixels: np.ndarray, d
     dp = depth_flat[pixels]
     behind = meets & (dp > dz * (1.0 + cfg.rim_behind_rel_tol))
     on = meets & (np.abs(dp - dz) <= cfg.rim_behind_rel_tol * dz)
-    if _DEBUG:
-        print("    rim check: depths", len(pixels), "on", int(on.sum()), "behind", int(behind.sum()))
     return bool(behind.sum() <= max(cfg.max_rim_behind_px, cfg.max_rim_behind_fraction * (on.sum() + behind.sum())))
 
 
@@ -544,9 +539,6 @@ def propose_fills(depth: np.ndarray, rgb: np.ndarray, rays: np.ndarray, views: l
         sy, sx = np.nonzero(support)
         flat = (sy + r0) * w + (sx + c0)
         planes = ransac_planes(X_all[flat], pix_all[flat], sub[sy, sx], cfg, rng, up_cam, axes_cam)
-        if cfg.rim_check_region_planes:
-            planes = [pl for pl in planes
-                      if _hides_little(pl.normal_cam, pl.offset_m, flat, depth.reshape(-1), rays, cfg)]
         stats["planes"] += len(planes)
         if not planes:
             continue
@@ -559,10 +551,7 @@ def propose_fills(depth: np.ndarray, rgb: np.ndarray, rays: np.ndarray, views: l
         cand = np.full((len(planes), len(region_flat)), np.inf)
         for k, pl in enumerate(planes):
             dk, cos = plane_depth(pl.normal_cam, pl.offset_m, region_rays)
-            if cfg.hull_for_room_planes or not _is_room_plane(pl.normal_cam, axes_cam):
-                hull = _hull_mask(pl.inlier_pix, h, w, cfg.hull_margin_px).reshape(-1)[region_flat]
-            else:
-                hull = np.ones(len(region_flat), bool)
+            hull = _hull_mask(pl.inlier_pix, h, w, cfg.hull_margin_px).reshape(-1)[region_flat]
             on_plane = (stereo <= 0) | (np.abs(stereo - dk) <= cfg.inlier_rel_tol * dk)
             ok = hull & on_plane & (dk >= min_depth_m) & (dk <= max_depth_m) & (cos >= cfg.min_ray_cosine)
             cand[k, ok] = dk[ok]
@@ -631,7 +620,6 @@ def propagate_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rg
                 continue
             rs, cs = _crop(*cstats[c, :4], 4 * ring + 2, h, w)
             hole = comp[rs, cs] == c
-            band = cv2.dilate(hole.astype(np.uint8), k1).astype(bool) & ~hole
             near = cv2.dilate(hole.astype(np.uint8), k2).astype(bool)
             fid_c = fid_hw[rs, cs]
             ids, counts = np.unique(fid_c[near & (fid_c >= 0)], return_counts=True)
@@ -688,9 +676,6 @@ def propagate_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rg
             if not results:
                 continue
             results.sort(key=lambda r: -r[0])
-            if _DEBUG:
-                print("   prop hole", cstats[c, :4], "sources", [(int(k), np.round(all_fills[int(k)].normal_cam, 2).tolist(), int((src_all == k).sum())) for k in np.unique(src_all)] , "own", int((src_all < 0).sum()),
-                      "hyps", [(r[0], np.round(r[1], 2).tolist(), round(r[2], 2)) for r in results])
             n_in, nh, d, P_in = results[0]
             if n_in < cfg.min_propagated_inliers:
                 continue
@@ -799,31 +784,3 @@ def cross_check_fills(fills: list[Fill], rays: np.ndarray, views: list[Neighbour
         if n_met < cfg.min_free_space_met or n_behind <= cfg.max_cross_fraction * n_met:
             kept.append(f)
     return kept
-
-
-def keyframe_fills(depth: np.ndarray, rgb: np.ndarray, rays: np.ndarray, views: list[NeighbourView],
-                   cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float,
-                   up_cam: np.ndarray | None = None, axes_cam: np.ndarray | None = None,
-                   seed: int = 0) -> tuple[list[Fill], dict]:
-    """propose_fills then propagate_fills for one keyframe (arguments as there)."""
-    if not cfg.enabled:
-        return [], {}
-    labels, _ = segment_uniform_regions(rgb, cfg)
-    fills, stats = propose_fills(depth, rgb, rays, views, cfg, min_depth_m=min_depth_m, max_depth_m=max_depth_m,
-                                 up_cam=up_cam, axes_cam=axes_cam, seed=seed, labels=labels)
-    more, st2 = propagate_fills(depth, labels, fills, rgb, rays, views, cfg, min_depth_m=min_depth_m,
-                                max_depth_m=max_depth_m, up_cam=up_cam, axes_cam=axes_cam)
-    stats.update(st2)
-    return fills + more, stats
-
-
-def densify_depth(depth: np.ndarray, rgb: np.ndarray, rays: np.ndarray, views: list[NeighbourView],
-                  cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float,
-                  up_cam: np.ndarray | None = None, axes_cam: np.ndarray | None = None,
-                  seed: int = 0) -> tuple[np.ndarray, dict]:
-    """One keyframe on its own: keyframe_fills, then apply_fills. Returns (depth (h, w) float32, stats)."""
-    fills, stats = keyframe_fills(depth, rgb, rays, views, cfg, min_depth_m=min_depth_m, max_depth_m=max_depth_m,
-                                  up_cam=up_cam, axes_cam=axes_cam, seed=seed)
-    out = apply_fills(depth, fills)
-    stats["filled_px"] = int(((out > 0) & (depth <= 0)).sum())
-    return out, stats
