@@ -540,9 +540,18 @@ def test_colmap_scale_warning_user_scale_and_depth_scale(tmp_path, reference):
     T = scale_matrix(s)
     root = write_colmap(tmp_path / "c", binary=True, model_from_engine=T)
     with pytest.warns(InputWarning, match="no metric scale"):
-        seq = open_colmap_sequence(root, estimate_up=False)
+        seq = open_colmap_sequence(root, estimate_up=False, estimate_scale=False)
     assert seq.metric_scale == "" and any("no metric scale" in w for w in seq.warnings)
     assert np.allclose(seq.poses[:, :3, 3], s * scene()[0][:, :3, 3])
+    # by default the scale comes from the cameras' height above the floor: 1.4 m in this scene,
+    # 1.5 m assumed, so 7 % too large; with the true height, the true scale
+    with pytest.warns(InputWarning, match=r"no metric scale in the capture: estimated [0-9.]+ m per unit"):
+        seq = open_colmap_sequence(root, estimate_up=False)
+    assert seq.metric_scale == "estimated"
+    assert seq.report["scale_m_per_unit"] * s == pytest.approx(1.5 / 1.4, rel=0.02)
+    seq = quiet(open_colmap_sequence, root, estimate_up=False, camera_height_m=1.4)
+    assert seq.report["scale_m_per_unit"] * s == pytest.approx(1.0, rel=0.02)
+    assert np.allclose(seq.poses[:, :3, 3], scene()[0][:, :3, 3], atol=0.05)
     seq = quiet(open_colmap_sequence, root, estimate_up=False, scale=1 / s)
     assert np.allclose(seq.poses, scene()[0], atol=POSE_TOL)
     # sensor depth beside the photos gives the scale
@@ -1131,3 +1140,34 @@ def test_fuzz_random_transforms_json(meta):
         run_reader("transforms", work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def test_reconstruct_scale_options_reach_the_reader(tmp_path):
+    """--scale / --camera-height / --no-scale-estimate go to readers of captures without metric
+    scale; for a metric capture, or with a non-positive value, they are a clear error."""
+    import argparse
+
+    from planarrecon_blender.core.commands.reconstruct import reader_options
+
+    def args(sequence, **kw):
+        base = dict(sequence=str(sequence), no_upright=False, scale=None, camera_height=None, no_scale_estimate=False)
+        base.update(kw)
+        return argparse.Namespace(**base)
+
+    s = 0.25
+    root = write_colmap(tmp_path / "c", binary=True, model_from_engine=scale_matrix(s))
+    options = reader_options(args(root, scale=1 / s, no_upright=True))
+    assert options == {"scale": 1 / s, "estimate_up": False}
+    seq = quiet(open_sequence, root, **options)
+    assert seq.metric_scale == "user" and np.allclose(seq.poses, scene()[0], atol=POSE_TOL)
+    seq = quiet(open_sequence, root, **reader_options(args(root, no_scale_estimate=True)))
+    assert seq.metric_scale == ""
+    seq = quiet(open_sequence, root, **reader_options(args(root, camera_height=1.4)))
+    assert seq.metric_scale == "estimated" and seq.report["scale_m_per_unit"] * s == pytest.approx(1.0, rel=0.02)
+    assert reader_options(args(root)) == {}
+    with pytest.raises(InputError, match="--scale must be a positive"):
+        reader_options(args(root, scale=-2.0))
+    stray = write_stray(tmp_path / "stray")
+    with pytest.raises(InputError, match="already metric") as err:
+        reader_options(args(stray, camera_height=1.4))
+    assert str(stray) in str(err.value)

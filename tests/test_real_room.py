@@ -1,6 +1,7 @@
 """The real captured room (shared/data/real_room_colmap): 35 photos with a COLMAP model (binary and
 text) and an instant-ngp transforms.json made from it. Both imports must come out upright and
-agree with each other up to the uniform scale between the two files (about 0.6865)."""
+agree with each other up to the uniform scale between the two files (about 0.6865) as read, and
+in metres once each estimates its scale from the cameras' height above the floor."""
 
 from __future__ import annotations
 
@@ -30,12 +31,13 @@ def quiet(fn, *args, **kwargs):
 
 @pytest.fixture(scope="module")
 def colmap_seq():
-    return quiet(open_colmap_sequence, ROOM)
+    """As read: the model's own units (no scale estimate)."""
+    return quiet(open_colmap_sequence, ROOM, estimate_scale=False)
 
 
 @pytest.fixture(scope="module")
 def transforms_seq():
-    return quiet(open_transforms_sequence, ROOM / "transforms.json")
+    return quiet(open_transforms_sequence, ROOM / "transforms.json", estimate_scale=False)
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +72,7 @@ def ransac_planes(points: np.ndarray, threshold: float, count: int, seed: int = 
 
 def test_colmap_import_binary_and_text(colmap_seq):
     with pytest.warns(InputWarning, match="no metric scale"):
-        text = open_colmap_sequence(ROOM / "text")
+        text = open_colmap_sequence(ROOM / "text", estimate_scale=False)
     seq = colmap_seq
     assert len(seq) == 35 and not seq.has_depth and seq.metric_scale == ""
     assert seq.frame_names == [f"{i:04d}" for i in range(1, 36)]
@@ -146,3 +148,52 @@ def test_colmap_and_transforms_agree_up_to_scale(colmap_seq, transforms_seq):
     a, b = c.frame(17), t.frame(17)
     assert np.allclose(a.K_color, b.K_color)
     assert np.array_equal(a.color, b.color)
+
+
+def test_estimated_scale_is_the_same_from_both_files():
+    """The two files differ by a uniform scale (0.6865); each estimates its own from the cameras'
+    height above the floor of the same sparse points, so both come out in the same metres."""
+    with pytest.warns(InputWarning, match="estimated [0-9.]+ m per unit"):
+        c = open_colmap_sequence(ROOM)
+    t = quiet(open_transforms_sequence, ROOM / "transforms.json")
+    assert c.metric_scale == t.metric_scale == "estimated"
+    S = umeyama_similarity(c.poses[:, :3, 3], t.poses[:, :3, 3])
+    assert float(np.cbrt(np.linalg.det(S[:3, :3]))) == pytest.approx(1.0, abs=0.01)
+    for seq in (c, t):
+        info = seq.report["scale_estimate"]
+        # a room of plausible height (the floor and ceiling from the sparse points' extent)
+        assert 1.8 < info["room_height_m"] < 3.5, info
+
+
+def test_reconstruction_walls_floor_and_furniture_top(tmp_path):
+    """RGB only (the mvs backend) at the estimated scale: walls vertical and at right angles to
+    each other, the floor the lowest horizontal plane, about the assumed camera height below the
+    cameras, and a furniture top (the bed or the desk here) between the floor and the cameras."""
+    from planarrecon_blender.core.config import ReconConfig
+    from planarrecon_blender.core.io.export import build_meshes
+    from planarrecon_blender.core.pipeline import Reconstructor
+
+    seq = quiet(open_sequence, ROOM / "sparse" / "0")
+    reconstructor = Reconstructor(ReconConfig(geometry="mvs"))
+    for _ in reconstructor.run(seq):
+        pass
+    planes = reconstructor.result.planes
+    meshes, _ = build_meshes(planes)
+    area_of = {m.plane_id: m.area for m in meshes}
+    normals = np.array([p.normal for p in planes])
+    heights = np.array([p.centroid[2] for p in planes])
+    areas = np.array([area_of.get(p.id, 0.0) for p in planes])
+    tilt = np.array([angle_between_deg(n if n[2] >= 0 else -n, Z) for n in normals])
+    walls = np.flatnonzero((tilt > 87) & (areas > 1.0))
+    flats = np.flatnonzero(tilt < 3)
+    assert len(walls) >= 2 and len(flats) >= 2, (tilt, areas)
+    for i in walls:
+        for j in walls:
+            angle = angle_between_deg(normals[i], normals[j])
+            assert min(angle, abs(angle - 90), abs(angle - 180)) < 3.0, (i, j, angle)
+    assert any(abs(angle_between_deg(normals[i], normals[j]) - 90) < 3.0 for i in walls for j in walls)
+    floor = flats[np.argmin(heights[flats])]
+    camera_z = float(np.median(seq.poses[:, 2, 3]))
+    assert 1.2 < camera_z - heights[floor] < 1.8  # the 1.5 m prior, give or take the floor's fit
+    above = heights[flats] - heights[floor]
+    assert ((above > 0.3) & (above < 1.1)).any(), above

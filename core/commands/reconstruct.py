@@ -28,6 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fragment-keyframes", type=int, default=None, metavar="N", help="keyframes per fragment (9)")
     parser.add_argument("--no-upright", action="store_true",
                         help="do not estimate the up axis; keep the input's world as it is")
+    parser.add_argument("--scale", type=float, default=None, metavar="M",
+                        help="metres per unit of a capture without metric scale (COLMAP, transforms.json made "
+                             "from COLMAP); default: sensor depth, else estimated from the camera height")
+    parser.add_argument("--camera-height", type=float, default=None, metavar="M",
+                        help="camera height above the floor the scale estimate assumes, metres (1.5)")
+    parser.add_argument("--no-scale-estimate", action="store_true",
+                        help="take the units of a capture without metric scale as metres")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="CPU threads for torch (default: torch's choice; 1 is much faster on a busy machine)")
     parser.add_argument("--save-surface", action="store_true",
@@ -145,6 +152,33 @@ def write_textured_outputs(meshes, sequence, result, out_dir, report: bool = Fal
     return written
 
 
+def reader_options(args: argparse.Namespace) -> dict:
+    """Keyword arguments for the sequence's reader from the command line. Scale options are
+    passed only to readers of captures without metric scale (the others are metric); given to
+    any other reader they are an error, as they would be silently ignored."""
+    import inspect
+
+    from ..errors import InputError
+    from ..io.open import detect_layout
+
+    options: dict = {"estimate_up": False} if args.no_upright else {}
+    for flag, value in (("--scale", args.scale), ("--camera-height", args.camera_height)):
+        if value is not None and not 0 < value < float("inf"):
+            raise InputError(f"{flag} must be a positive number of metres, not {value}")
+    scale_options = {k: v for k, v in (("scale", args.scale), ("camera_height_m", args.camera_height)) if v is not None}
+    if args.no_scale_estimate:
+        scale_options["estimate_scale"] = False
+    if scale_options:
+        layout = detect_layout(args.sequence)
+        accepted = set(inspect.signature(layout.opener).parameters) if layout is not None else set()
+        if layout is not None and not set(scale_options) <= accepted:
+            raise InputError(f"--scale / --camera-height / --no-scale-estimate apply to captures without metric "
+                             f"scale (COLMAP, transforms.json); a {layout.name} capture is already metric",
+                             args.sequence)
+        options.update(scale_options)
+    return options
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
@@ -162,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(int(args.threads))
-    sequence = open_sequence(args.sequence, **({"estimate_up": False} if args.no_upright else {}))
+    sequence = open_sequence(args.sequence, **reader_options(args))
     reconstructor = Reconstructor(cfg)
     total = len(sequence) if cfg.max_frames is None else min(len(sequence), max(0, cfg.max_frames))
     bar = tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)

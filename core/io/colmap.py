@@ -14,9 +14,10 @@ The reader inverts them to camera-to-world.
 
 Scale and up: an SfM model has no metric scale and an arbitrary up axis. The scale comes from
 the caller (``scale=``, metres per model unit) or, when sensor depth maps are present, from the
-ratio of sensor depth to model depth at the sparse points; otherwise the model's units are
-taken as metres and the sequence says so (``warnings``, ``metric_scale == ""`` and a Python
-InputWarning). The up axis is estimated from the cameras and refined with the normals of the
+ratio of sensor depth to model depth at the sparse points; otherwise it is estimated from the
+cameras' height above the floor of the points3D (``metric_scale.py``; ``metric_scale ==
+"estimated"``, with a warning that says so), and only when that fails are the model's units taken
+as metres (``metric_scale == ""``). Every case but the user's scale emits a Python InputWarning. The up axis is estimated from the cameras and refined with the normals of the
 points3D (floor and ceiling normals along z, wall normals horizontal).
 
 Frames are sorted by image name (natural order). Distorted camera models are undistorted to a
@@ -478,6 +479,8 @@ def open_colmap_sequence(
     keep_up_within_deg: float = 2.0,
     depth_unit_m: float | None = None,
     max_depth_scale_images: int = 30,
+    estimate_scale: bool = True,
+    camera_height_m: float | None = None,
 ) -> CaptureSequence:
     """Open a COLMAP sparse model (the model folder or a project folder above it).
 
@@ -485,7 +488,9 @@ def open_colmap_sequence(
       above it). depth_dir: optional sensor depth maps named like the photos (default:
       ``depth/`` beside the images folder when it exists); PNG uint16 millimetres (``depth_unit_m``
       metres per unit), EXR/.npy float metres. scale: metres per model unit; without it, sensor depth
-      gives it, else the model units are taken as metres and the sequence warns.
+      gives it, else (``estimate_scale``) the cameras' height above the floor, assumed
+      ``camera_height_m`` metres (default 1.5), else the model units are taken as metres; the
+      sequence warns in the last two cases.
     estimate_up / keep_up_within_deg: rotate the model so that up is +z (cameras, refined with the
       points3D normals) unless it is already within ``keep_up_within_deg`` degrees.
     Raises InputError naming the file for a missing or malformed model, unsupported camera models,
@@ -591,10 +596,13 @@ def open_colmap_sequence(
         else:
             warnings_list.append(f"could not take the scale from the depth maps ({samples} usable sparse-point "
                                  "samples); model units are taken as metres")
+    unscaled_warning = ""
     if scale is None:
         scale = 1.0
-        warnings_list.append("COLMAP models have no metric scale: the model's units are taken as metres. Pass "
-                             "scale= (metres per model unit), or provide depth maps, for metric planes")
+        unscaled_warning = ("COLMAP models have no metric scale: the model's units are taken as metres. Pass "
+                            "scale= (metres per model unit), or provide depth maps, for metric planes")
+        if not estimate_scale:
+            warnings_list.append(unscaled_warning)
     report["scale_m_per_unit"] = float(scale)
 
     up_points = None
@@ -625,6 +633,9 @@ def open_colmap_sequence(
         metric_scale=metric,
         warnings_list=warnings_list,
         report=report,
+        estimate_scale=bool(unscaled_warning) and estimate_scale,
+        camera_height_m=camera_height_m,
+        unscaled_warning=unscaled_warning,
     )
     seq.color_paths = [color_paths[j] for j in seq.source_index]
     seq.image_names = [names[j] for j in seq.source_index]

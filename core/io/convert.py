@@ -1002,6 +1002,9 @@ def finish_sequence(
     report: dict | None = None,
     color_size_of: Callable[[int], tuple[int, int]] | None = None,
     extra_skipped: dict[str, list[str]] | None = None,
+    estimate_scale: bool = False,
+    camera_height_m: float | None = None,
+    unscaled_warning: str = "",
 ) -> CaptureSequence:
     """Clean the track, estimate the up axis, and build the CaptureSequence (common tail of the readers).
 
@@ -1009,7 +1012,12 @@ def finish_sequence(
     units (may hold inf/nan for lost tracking). fixed_world_from_input: the format's own
     conversion (axes, metric scale) into a z-up metric world; when ``estimate_up``, the rotation
     from ``estimate_world_from_input`` (cameras, then ``up_points`` planes) is applied after it.
+    estimate_scale: the capture has no metric scale (``fixed_world_from_input`` holds none): take
+    it from the cameras' height above the floor of ``up_points`` (``metric_scale.py``,
+    ``camera_height_m`` metres, default 1.5); when that fails, the units stay metres and
+    ``unscaled_warning`` is added to the warnings.
     """
+    from .metric_scale import DEFAULT_CAMERA_HEIGHT_M, scale_from_camera_height
     from .upright import estimate_world_from_input
 
     warnings_list = list(warnings_list or [])
@@ -1050,6 +1058,30 @@ def finish_sequence(
         R, up_info = estimate_world_from_input(metric_poses[keep], points=points, keep_within_deg=keep_up_within_deg)
         world_from_input = R @ fixed
     report["up"] = up_info
+    if estimate_scale:
+        s = None
+        if up_points is not None and len(up_points):
+            upright = world_from_input @ np.linalg.inv(fixed)
+            pts = apply_points(upright, plausible_points(apply_points(fixed, up_points), metric_poses[keep, :3, 3]))
+            centres = apply_points(upright, metric_poses[keep, :3, 3])
+            height = DEFAULT_CAMERA_HEIGHT_M if camera_height_m is None else camera_height_m
+            s, scale_info = scale_from_camera_height(pts, centres, camera_height_m=height)
+        else:
+            scale_info = {"method": "camera_height", "failed": "no sparse points"}
+        report["scale_estimate"] = scale_info
+        if s is None:
+            if unscaled_warning:
+                warnings_list.append(f"{unscaled_warning} (no scale estimate: {scale_info['failed']})")
+        else:
+            world_from_input = scale_matrix(s) @ world_from_input
+            metric_scale = "estimated"
+            report["scale_m_per_unit"] = float(s * similarity_scale(fixed))
+            room = scale_info.get("room_height_m")
+            warnings_list.append(
+                f"no metric scale in the capture: estimated {report['scale_m_per_unit']:.4g} m per unit from the "
+                f"cameras' height above the floor (assumed {scale_info['camera_height_m']:.2f} m"
+                + (f"; the room comes out {room:.2f} m high" if room is not None else "")
+                + "). Pass scale= (metres per unit) for exact metric planes")
     source_index = keep
     seq = CaptureSequence(
         name=name,

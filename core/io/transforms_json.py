@@ -21,8 +21,10 @@ undistorted to a pinhole image with the same K.
 
 Scale and up: the file does not record its unit. Exports of phone apps are metric; COLMAP-based
 ones (instant-ngp's colmap2nerf, ns-process-data images) are not. ``scale=`` (metres per unit)
-sets it; with depth maps the poses are taken as metric like the depth; otherwise units are taken
-as metres and the sequence warns. The up axis is estimated (cameras held upright; refined with
+sets it; with depth maps the poses are taken as metric like the depth; with a COLMAP model beside
+the file (so the file came from it) the scale is estimated from the cameras' height above the
+floor (``metric_scale.py``); otherwise units are taken as metres. The sequence warns in the last
+two cases. The up axis is estimated (cameras held upright; refined with
 the normals of a point cloud: ``ply_file_path``, or the COLMAP model beside the file, aligned to
 this file's world through the matching image names) and applied when more than
 ``keep_up_within_deg`` (default 2) degrees off +z: colmap2nerf's z is the mean camera up, which
@@ -186,13 +188,17 @@ def open_transforms_sequence(
     keep_up_within_deg: float = 2.0,
     depth_unit_m: float | None = None,
     use_point_cloud: bool = True,
+    estimate_scale: bool = True,
+    camera_height_m: float | None = None,
 ) -> CaptureSequence:
     """Open a transforms.json capture (the file, or the folder holding transforms.json).
 
     scale: metres per unit of the file. depth_unit_m: metres per unit of 16-bit depth images
     (default 0.001, millimetres; float depth images are metres). estimate_up / keep_up_within_deg:
     see the module docstring; use_point_cloud: refine the up estimate with ply_file_path or a
-    COLMAP model beside the file. Raises InputError naming the file for a missing or malformed
+    COLMAP model beside the file. estimate_scale / camera_height_m: a file made from a COLMAP model
+    (one beside it) with no depth and no ``scale`` gets its scale from the cameras' height above
+    the floor (``metric_scale.py``, default 1.5 m); other files' units are taken as metres. Raises InputError naming the file for a missing or malformed
     file, missing images, unsupported camera models, or non-rigid poses.
     """
     src = Path(path)
@@ -285,21 +291,29 @@ def open_transforms_sequence(
         scale = 1.0
     else:
         scale = 1.0
-        warnings_list.append("transforms.json does not record its unit: poses are taken as metres (true for phone-app "
-                             "exports, not for COLMAP-based ones). Pass scale= (metres per unit) for metric planes")
+    unscaled_warning = ""
+    if not metric:
+        unscaled_warning = ("transforms.json does not record its unit: poses are taken as metres (true for phone-app "
+                            "exports, not for COLMAP-based ones). Pass scale= (metres per unit) for metric planes")
     report["scale_m_per_unit"] = float(scale)
 
     up_points = None
-    if estimate_up and use_point_cloud:
+    points_from_colmap = False
+    if (estimate_up or (estimate_scale and unscaled_warning)) and use_point_cloud:
         note = ""
         ply = meta.get("ply_file_path")
         if isinstance(ply, str) and (folder / ply).is_file():
             up_points, note = _ply_points(folder / ply)
         else:
             up_points, note = _colmap_points_in_file_world(folder, [fp for fp, _ in entries], input_poses)
+            points_from_colmap = up_points is not None and len(up_points) > 0
         if note:
             warnings_list.append(note)
         report["up_points"] = 0 if up_points is None else int(len(up_points))
+    # a COLMAP model beside the file: the file came from it, and its unit is arbitrary
+    scale_estimated = bool(unscaled_warning) and estimate_scale and points_from_colmap
+    if unscaled_warning and not scale_estimated:
+        warnings_list.append(unscaled_warning)
 
     def read_depth(j: int) -> np.ndarray:
         p = depth_paths[j]
@@ -329,6 +343,9 @@ def open_transforms_sequence(
         metric_scale=metric,
         warnings_list=warnings_list,
         report=report,
+        estimate_scale=scale_estimated,
+        camera_height_m=camera_height_m,
+        unscaled_warning=unscaled_warning,
         color_size_of=lambda j: image_size(color_paths[j]),
         extra_skipped={"duplicate_listed": duplicates} if duplicates else None,
     )
