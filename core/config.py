@@ -124,6 +124,9 @@ class MeshConfig:
     min_hole_area_m2: float = 0.05
     #: at most this many holes (the largest) per plane
     max_holes: int = 8
+    #: disconnected parts of a plane's support (a floor on both sides of a bed) are meshed when at
+    #: least this large, square metres; the largest part always is
+    min_part_area_m2: float = 0.15
     #: outline edges within this angle of the plane's dominant direction (or its right angle)
     #: are made exactly parallel to it, degrees
     regularise_angle_deg: float = 12.0

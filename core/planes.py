@@ -45,7 +45,10 @@ class PlaneMesh:
     faces:     (F, 3) int64 triangles, counter-clockwise seen from the normal side.
     uv:        (V, 2) float32 texture coordinates in [0, 1] (per plane image).
     uv_metric: (V, 2) float64 plane coordinates in metres (u, v axes of the plane).
-    outline:   list of (K, 3) loops: the outer boundary first, then holes.
+    outline:   list of (K, 3) loops of the main (largest) part: the outer boundary first, then holes.
+    more_outlines: the other parts of the plane (its support falls apart, e.g. a floor on both
+               sides of a bed), each a list of loops like ``outline``; their triangles are in
+               ``faces`` too.
     image:     optional HxWx3 uint8 RGB baked texture.
     """
 
@@ -56,6 +59,12 @@ class PlaneMesh:
     uv_metric: np.ndarray | None = None
     outline: list[np.ndarray] = field(default_factory=list)
     image: np.ndarray | None = None
+    more_outlines: list[list[np.ndarray]] = field(default_factory=list)
+
+    @property
+    def part_outlines(self) -> list[list[np.ndarray]]:
+        """Every part's loops (outer first, then holes), the main part first."""
+        return ([self.outline] if self.outline else []) + list(self.more_outlines)
 
     @property
     def area(self) -> float:

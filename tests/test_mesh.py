@@ -279,3 +279,44 @@ def test_degenerate_planes_are_skipped():
     planes = [Plane(1, np.array([0, 0, 1.0]), 0.0, line[:2]),
               Plane(2, np.array([0, 0, 0.0]), 0.0, line)]
     assert build_plane_meshes(planes, cfg) == []
+
+
+def test_a_support_in_parts_keeps_every_large_part_in_one_mesh():
+    """A floor seen on both sides of a bed: two rectangles 1 m apart, plus a speck too small to keep.
+    One mesh holds both rectangles (4 corners each) with one texture layout; the speck is dropped."""
+    from planarrecon_blender.core.io.export import planes_json_dict
+    from planarrecon_blender.core.texture.bake import _plane_texels
+
+    q = floor_quad(3.0, 1.6)
+    pts = quad_points(q, holes=[(1.2, 2.2, -1, 2)])               # a 1 m strip across it left empty
+    speck = q.origin + 2.9 * q.u_axis + 1.5 * q.v_axis + 0.04 * np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    plane = Plane(1, q.normal, q.offset, np.vstack([pts, speck]).astype(np.float32), float(len(pts)))
+    (mesh,) = build_plane_meshes([plane], MeshConfig())
+    assert len(mesh.outline) == 1 and len(mesh.outline[0]) == 4
+    assert len(mesh.more_outlines) == 1 and len(mesh.more_outlines[0]) == 1 and len(mesh.more_outlines[0][0]) == 4
+    assert mesh.area == pytest.approx(2.0 * 1.6, abs=0.15)      # both parts, 1.2 m + 0.8 m wide
+    assert len(mesh.faces) == 4 and mesh.uv.min() >= 0 and mesh.uv.max() <= 1
+    # only the largest part with the part threshold off (the former behaviour)
+    (main_only,) = build_plane_meshes([plane], MeshConfig(min_part_area_m2=1e9))
+    assert not main_only.more_outlines and main_only.area == pytest.approx(1.2 * 1.6, abs=0.1)
+    # the baked texture covers both parts, not the gap between them
+    texels = _plane_texels(mesh, MeshConfig(texel_size_m=0.02))
+    covered = len(texels.rows) * 0.02 ** 2
+    assert 2.0 * 1.6 * 0.95 < covered < 2.0 * 1.6 * 1.25, covered
+    # planes.json: the main part as boundary, the other under parts
+    class Result:
+        planes, keyframe_indices, world_from_input, config, timings = [plane], [], np.eye(4), {}, {}
+    js = planes_json_dict(Result(), [mesh], "core.mesh")
+    (entry,) = js["planes"]
+    assert len(entry["boundary"]) == 4 and len(entry["parts"]) == 1 and len(entry["parts"][0]["boundary"]) == 4
+
+
+def test_outline_parts_largest_first_and_small_ones_dropped():
+    sq = lambda x0, side: np.stack(np.meshgrid(np.arange(x0, x0 + side, 0.04), np.arange(0, side, 0.04)), -1).reshape(-1, 2)
+    pts = np.vstack([sq(0.0, 0.7), sq(2.0, 1.0), sq(4.0, 0.2)])    # 0.49, 1.0 and 0.04 m2
+    o = support_outline(pts, 0.04, min_part_area_m2=0.15)
+    assert o.area_m2 == pytest.approx(1.0, rel=0.1) and len(o.parts) == 1
+    assert o.parts[0].area_m2 == pytest.approx(0.49, rel=0.15)
+    assert o.dropped_area_m2 == pytest.approx(0.04, rel=0.5)
+    o = support_outline(pts, 0.04)
+    assert not o.parts and o.dropped_area_m2 == pytest.approx(0.53, rel=0.15)

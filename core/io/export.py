@@ -198,6 +198,9 @@ def planes_json_dict(result: Any, meshes: list[PlaneMesh], mesh_source: str) -> 
             "boundary": (np.asarray(m.outline[0], float).tolist() if m is not None and m.outline
                          else []),
             "holes": ([np.asarray(h, float).tolist() for h in m.outline[1:]] if m is not None else []),
+            "parts": ([{"boundary": np.asarray(loops[0], float).tolist(),
+                        "holes": [np.asarray(h, float).tolist() for h in loops[1:]]}
+                       for loops in m.more_outlines] if m is not None else []),
             "label": p.label,
             "support": float(p.support),
             "n_points": int(len(p.points)) if p.points is not None else 0,

@@ -71,8 +71,9 @@ def lowpoly_polygon(outline: RasterOutline, config: MeshConfig,
     return outer, holes
 
 
-def polygon_mesh(poly: PlanePolygon, config: MeshConfig) -> PlaneMesh:
-    """Triangulate a plane polygon and lift it to 3-D with per-plane UVs."""
+def _triangulated(poly: PlanePolygon) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(vertices (V, 2), faces (F, 3), rings: outer CCW then holes CW) of one polygon; holes that
+    make the triangulation fail are dropped, smallest first."""
     holes = list(poly.holes)
     while True:
         try:
@@ -82,12 +83,30 @@ def polygon_mesh(poly: PlanePolygon, config: MeshConfig) -> PlaneMesh:
             if not holes:
                 raise
             holes = holes[:-1]  # drop the smallest hole and try again
+    return verts2d, faces, [oriented(poly.outer, ccw=True)] + [oriented(h, ccw=False) for h in holes]
+
+
+def polygon_mesh(poly: PlanePolygon, config: MeshConfig, more_parts: list[PlanePolygon] = ()) -> PlaneMesh:
+    """Triangulate a plane polygon (and the other parts of the same plane, in the same basis) and
+    lift it to 3-D with per-plane UVs (one texture layout over all parts)."""
     b = poly.basis
-    rings = [oriented(poly.outer, ccw=True)] + [oriented(h, ccw=False) for h in holes]
+    verts2d, faces, rings = _triangulated(poly)
+    more_outlines = []
+    for part in more_parts:
+        try:
+            v2, f2, r2 = _triangulated(part)
+        except ValueError:
+            log.debug("plane %d: a part could not be triangulated, left out", poly.plane_id)
+            continue
+        if len(f2) == 0:
+            continue
+        faces = np.vstack([faces, f2 + len(verts2d)]) if len(faces) else f2
+        verts2d = np.vstack([verts2d, v2])
+        more_outlines.append([b.to_3d(r) for r in r2])
     layout = texture_layout(verts2d, config.texel_size_m, config.max_texture_px, config.texture_padding_px)
     return PlaneMesh(plane_id=poly.plane_id, vertices=b.to_3d(verts2d), faces=faces,
                      uv=layout.uv(verts2d), uv_metric=verts2d.astype(np.float64),
-                     outline=[b.to_3d(r) for r in rings])
+                     outline=[b.to_3d(r) for r in rings], more_outlines=more_outlines)
 
 
 def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMesh]:
@@ -100,20 +119,24 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMes
             continue
         basis = plane_basis(plane.normal, plane.offset)
         outline = support_outline(basis.to_2d(pts), config.support_spacing_m, config.close_gaps_m,
-                                  config.min_hole_area_m2)
+                                  config.min_hole_area_m2, config.min_part_area_m2)
         if outline is None:
             log.debug("plane %d: too few support points for an outline", plane.id)
             continue
         prior = _WALL_AXIS_PRIOR_DEG if abs(basis.normal[2]) < _VERTICAL_NZ else 0.0
-        outer, holes = lowpoly_polygon(outline, config, prior)
-        polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
+        for part in [outline] + outline.parts:  # the main part first
+            outer, holes = lowpoly_polygon(part, config, prior)
+            polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
     if config.snap_distance_m > 0:
         polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg)
-    meshes = []
+    parts_of: dict[int, list[PlanePolygon]] = {}
     for poly in polys:
-        mesh = polygon_mesh(poly, config)
+        parts_of.setdefault(poly.plane_id, []).append(poly)
+    meshes = []
+    for plane_id, parts in parts_of.items():
+        mesh = polygon_mesh(parts[0], config, parts[1:])
         if len(mesh.faces) == 0:
-            log.debug("plane %d: degenerate outline, no mesh", poly.plane_id)
+            log.debug("plane %d: degenerate outline, no mesh", plane_id)
             continue
         meshes.append(mesh)
     return meshes

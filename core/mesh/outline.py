@@ -2,13 +2,15 @@
 
 The support points (about one per voxel) are drawn into an occupancy raster finer than the voxel
 spacing, each point covering its voxel's footprint; a morphological close bridges missing voxels;
-the largest connected part is kept, holes smaller than a threshold are filled, and
-``cv2.findContours`` with a two-level hierarchy gives the outer ring and the holes.
+the largest connected part is the main outline and the other parts of at least
+``min_part_area_m2`` are kept beside it (a floor seen on both sides of a bed); holes smaller than
+a threshold are filled, and ``cv2.findContours`` with a two-level hierarchy gives each part's
+outer ring and holes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -27,7 +29,9 @@ class RasterOutline:
     """outer: (K, 2) CCW ring of boundary-cell centres, metres; holes: CW rings, metres.
     cell_m: raster cell size; the region's true edge lies half a cell beyond these rings.
     mask: (H, W) uint8 region raster (row = v, column = u); origin_m: plane coords of cell (0, 0)'s
-    corner; area_m2: area of the region raster; dropped_area_m2: area of the other parts."""
+    corner; area_m2: area of the region raster; dropped_area_m2: area of the parts too small to keep.
+    parts: the other connected parts kept (each an outline of its own on the same raster grid,
+    largest first; empty for a connected support)."""
 
     outer: np.ndarray
     holes: list[np.ndarray]
@@ -36,6 +40,7 @@ class RasterOutline:
     origin_m: np.ndarray
     area_m2: float
     dropped_area_m2: float = 0.0
+    parts: list["RasterOutline"] = field(default_factory=list)
 
 
 def estimate_spacing(points_2d: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
@@ -60,10 +65,11 @@ def _contour_to_metres(contour: np.ndarray, origin_m: np.ndarray, cell_m: float)
 
 
 def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
-                    min_hole_area_m2: float = 0.02) -> RasterOutline | None:
+                    min_hole_area_m2: float = 0.02, min_part_area_m2: float | None = None) -> RasterOutline | None:
     """Outline of points (N, 2) plane metres. ``spacing_m``: support spacing (estimated when None);
-    ``close_m``: gaps up to about this wide are bridged; holes under ``min_hole_area_m2`` are filled.
-    None when there are fewer than 3 points."""
+    ``close_m``: gaps up to about this wide are bridged; holes under ``min_hole_area_m2`` are filled;
+    parts other than the largest are kept (in ``parts``) when at least ``min_part_area_m2`` large
+    (None: only the largest part). None when there are fewer than 3 points."""
     p = np.asarray(points_2d, float).reshape(-1, 2)
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < 3:
@@ -92,10 +98,23 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n < 2:
         return None
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    keep = 1 + int(np.argmax(areas))
-    dropped = float(areas.sum() - areas[keep - 1]) * cell * cell
-    mask = (labels == keep).astype(np.uint8)
+    areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64) * cell * cell
+    order = 1 + np.argsort(-areas, kind="stable")
+    kept = [int(order[0])]
+    if min_part_area_m2 is not None:
+        kept += [int(k) for k in order[1:] if areas[k - 1] >= min_part_area_m2]
+    outlines = [o for o in (_part_outline(labels == k, origin, cell, min_hole_area_m2) for k in kept) if o is not None]
+    if not outlines:
+        return None
+    main = outlines[0]
+    main.dropped_area_m2 = float(areas.sum() - sum(areas[k - 1] for k in kept))
+    main.parts = outlines[1:]
+    return main
+
+
+def _part_outline(part: np.ndarray, origin: np.ndarray, cell: float, min_hole_area_m2: float) -> RasterOutline | None:
+    """The outline of one connected part (a boolean raster) with its holes."""
+    mask = part.astype(np.uint8)
     # fill small holes: background components (4-connected) that do not touch the border
     nb, blabels, bstats, _ = cv2.connectedComponentsWithStats(1 - mask, connectivity=4)
     border = np.unique(np.concatenate([blabels[0], blabels[-1], blabels[:, 0], blabels[:, -1]]))
@@ -118,4 +137,4 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
             holes.append(oriented(ring, ccw=False))
         child = hierarchy[child][0]
     return RasterOutline(outer=outer, holes=holes, cell_m=cell, mask=mask, origin_m=origin,
-                         area_m2=float(mask.sum()) * cell * cell, dropped_area_m2=dropped)
+                         area_m2=float(mask.sum()) * cell * cell)

@@ -29,7 +29,7 @@ from ..config import MeshConfig
 from ..io.frames import Frame, FrameSequence
 from ..planes import PlaneMesh
 from ..mesh.uv import TextureLayout, texture_layout
-from .raster import MeshFrame, clip_polygon, frustum_planes, mesh_frame, mesh_rings_2d, render_planes
+from .raster import MeshFrame, clip_polygon, frustum_planes, mesh_frame, mesh_parts_2d, render_planes
 
 log = logging.getLogger(__name__)
 
@@ -83,10 +83,14 @@ def _plane_texels(mesh: PlaneMesh, config: MeshConfig) -> _PlaneTexels:
     _ensure_uv_metric(mesh)
     fr = mesh_frame(mesh)
     layout = texture_layout(mesh.uv_metric, config.texel_size_m, config.max_texture_px, config.texture_padding_px)
-    outer, holes = mesh_rings_2d(mesh, fr)
+    parts = mesh_parts_2d(mesh, fr)
+    outer = parts[0][0]
     mask = np.zeros((layout.height, layout.width), np.uint8)
-    polys = [np.round((layout.to_pixels(r) - 0.5) * 16).astype(np.int32) for r in [outer] + holes]
-    cv2.fillPoly(mask, polys, 1, lineType=cv2.LINE_8, shift=4)
+    for part_outer, holes in parts:  # one fill per part: its holes cut only that part
+        part = np.zeros_like(mask)
+        polys = [np.round((layout.to_pixels(r) - 0.5) * 16).astype(np.int32) for r in [part_outer] + holes]
+        cv2.fillPoly(part, polys, 1, lineType=cv2.LINE_8, shift=4)
+        mask |= part
     if _BAKE_MARGIN_PX > 0:
         k = 2 * _BAKE_MARGIN_PX + 1
         mask = cv2.dilate(mask, np.ones((k, k), np.uint8))

@@ -56,12 +56,21 @@ def mesh_frame(mesh) -> MeshFrame:
 
 
 def mesh_rings_2d(mesh, frame: MeshFrame) -> tuple[np.ndarray, list[np.ndarray]]:
-    """The mesh's outline (outer, holes) in its 2-D frame."""
-    rings = [frame.to_2d(r) for r in mesh.outline] if mesh.outline else []
-    if not rings:  # no outline: fall back to the triangles' convex hull
+    """The mesh's main outline (outer, holes) in its 2-D frame."""
+    return mesh_parts_2d(mesh, frame)[0]
+
+
+def mesh_parts_2d(mesh, frame: MeshFrame) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """Every part's outline (outer, holes) in the mesh's 2-D frame, the main part first."""
+    parts = []
+    for loops in getattr(mesh, "part_outlines", [mesh.outline] if mesh.outline else []):
+        rings = [frame.to_2d(r) for r in loops]
+        if rings:
+            parts.append((rings[0], rings[1:]))
+    if not parts:  # no outline: fall back to the triangles' convex hull
         hull = cv2.convexHull(np.asarray(mesh.uv_metric, np.float32)).reshape(-1, 2).astype(float)
-        rings = [hull]
-    return rings[0], rings[1:]
+        parts = [(hull, [])]
+    return parts
 
 
 def clip_polygon(poly: np.ndarray, planes: np.ndarray) -> np.ndarray:
@@ -164,8 +173,9 @@ def render_planes(meshes: list, K: np.ndarray, pose: np.ndarray, width: int, hei
         by, bx = np.nonzero(band)
         if len(by):
             p2 = _plane_coords(bx + x0, by + y0, t[by, bx], fx, fy, cx, cy, o_c, fr.u_axis @ R, fr.v_axis @ R)
-            outer, holes = mesh_rings_2d(mesh, fr)
-            inside = points_in_polygon(p2, outer, holes)
+            inside = np.zeros(len(p2), bool)
+            for outer, holes in mesh_parts_2d(mesh, fr):
+                inside |= points_in_polygon(p2, outer, holes)
             sub[by[~inside], bx[~inside]] = 0
         dsub = depth[y0:y1, x0:x1]
         closer = (sub > 0) & (t > NEAR_M) & (t < dsub)
