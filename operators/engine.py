@@ -66,3 +66,51 @@ def select_keyframes(poses, translation_m: float, rotation_deg: float) -> list[i
     except ModuleNotFoundError as exc:
         raise _explain(exc) from exc
     return select(poses, translation_m, rotation_deg)
+
+
+def scale_reader_options(path: str, settings) -> dict:
+    """Reader keyword arguments from the scene's capture-scale settings (``capture_scale``: metres
+    per unit, 0 = from depth or estimated; ``camera_height_m``: the estimate's camera height) for
+    the capture at ``path``. Only readers of captures without metric scale (COLMAP,
+    transforms.json) take them; for metric captures, and at the defaults, this is {}."""
+    import inspect
+
+    from ..core.io.metric_scale import DEFAULT_CAMERA_HEIGHT_M
+    from ..core.io.open import detect_layout
+
+    options = {}
+    scale = float(getattr(settings, "capture_scale", 0.0) or 0.0)
+    height = float(getattr(settings, "camera_height_m", DEFAULT_CAMERA_HEIGHT_M) or DEFAULT_CAMERA_HEIGHT_M)
+    if scale > 0:
+        options["scale"] = scale
+    if abs(height - DEFAULT_CAMERA_HEIGHT_M) > 1e-6:
+        options["camera_height_m"] = height
+    if not options:
+        return {}
+    layout = detect_layout(path)
+    accepted = set(inspect.signature(layout.opener).parameters) if layout is not None else set()
+    return {k: v for k, v in options.items() if k in accepted}
+
+
+def with_scale_settings(open_sequence, settings):
+    """``open_sequence`` that applies the scene's capture-scale settings (see scale_reader_options)."""
+    if settings is None:
+        return open_sequence
+
+    def open_with_settings(path):
+        options = scale_reader_options(str(path), settings)
+        return open_sequence(path, **options) if options else open_sequence(path)
+
+    return open_with_settings
+
+
+class EngineWithScaleSettings:
+    """An engine whose ``open_sequence`` applies the scene's capture-scale settings; every other
+    entry point is the wrapped engine's."""
+
+    def __init__(self, engine, settings):
+        self._engine = engine
+        self.open_sequence = with_scale_settings(engine.open_sequence, settings)
+
+    def __getattr__(self, name):
+        return getattr(self._engine, name)

@@ -13,7 +13,7 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 
 from . import blender_objects as bo
-from .engine import EngineUnavailable, load_reader, select_keyframes
+from .engine import EngineUnavailable, load_reader, select_keyframes, with_scale_settings
 
 
 def import_sequence(context, path: str, create_cameras: bool, open_sequence=None, keyframe_selector=None):
@@ -21,10 +21,10 @@ def import_sequence(context, path: str, create_cameras: bool, open_sequence=None
 
     Returns (sequence, keyframe indices or [], cameras collection or None). Raises the reader's
     InputError, or EngineUnavailable when the engine cannot be imported."""
-    open_sequence = open_sequence or load_reader()
-    sequence = open_sequence(path)
     scene = context.scene
     settings = getattr(scene, "planarrecon", None)
+    open_sequence = with_scale_settings(open_sequence or load_reader(), settings)
+    sequence = open_sequence(path)
     translation_m, rotation_deg = 0.1, 15.0
     if settings is not None:
         settings.sequence_path = path
@@ -80,6 +80,8 @@ class PLANARRECON_OT_import_sequence(bpy.types.Operator):
         except PlanarReconError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        for message in list(getattr(sequence, "warnings", []))[:6]:  # e.g. the estimated scale, dropped frames
+            self.report({"WARNING"}, message)
         extra = f", {len(keyframes)} keyframe cameras" if self.create_cameras else ""
         skipped = len(sequence.skipped_invalid_pose)
         self.report({"INFO"}, f"Imported {sequence.name}: {len(sequence)} frames"

@@ -27,7 +27,7 @@ from bpy.props import EnumProperty, StringProperty
 
 from ..props import DEVICE_ITEMS, GEOMETRY_ITEMS, recon_config_from_settings
 from . import blender_objects as bo
-from .engine import EngineUnavailable, load_engine
+from .engine import EngineUnavailable, EngineWithScaleSettings, load_engine
 from .textures import encode_png
 
 # ----------------------------------------------------------------------------------------------
@@ -390,6 +390,8 @@ class ReconstructModal:
         except EngineUnavailable as exc:
             self.report({"ERROR"}, str(exc))
             return None
+        # the same scale settings as the import, so planes and keyframe cameras agree
+        engine = EngineWithScaleSettings(engine, settings)
         return engine, path, config
 
     def _set_ui(self, context, running: bool, text: str | None) -> None:

@@ -89,6 +89,11 @@ class PLANARRECON_PT_settings(bpy.types.Panel):
         col.prop(settings, "texel_size_m")
         col.prop(settings, "max_texture_px")
         layout.prop(settings, "create_cameras")
+        col = layout.column(align=True, heading="Capture Scale")
+        col.prop(settings, "capture_scale", text="Metres per Unit")
+        row = col.row()
+        row.active = settings.capture_scale == 0.0  # the height matters only to the estimate
+        row.prop(settings, "camera_height_m")
 
 
 classes = (PLANARRECON_PT_main, PLANARRECON_PT_settings)

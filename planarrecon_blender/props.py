@@ -10,6 +10,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from .core.config import MeshConfig, ReconConfig
+from .core.io.metric_scale import DEFAULT_CAMERA_HEIGHT_M as _CAMERA_HEIGHT_M
 
 _RECON = ReconConfig()
 _MESH = MeshConfig()
@@ -61,6 +62,15 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
     create_cameras: BoolProperty(
         name="Create Cameras", default=True,
         description="On import, add one camera per keyframe with its image as background")
+    capture_scale: FloatProperty(
+        name="Capture Scale", min=0.0, soft_max=10.0, precision=4, default=0.0,
+        description="Metres per unit of a capture without metric scale (COLMAP, transforms.json made from "
+                    "COLMAP). 0: from its depth maps, else estimated from the camera height")
+    camera_height_m: FloatProperty(
+        name="Camera Height", subtype="DISTANCE", unit="LENGTH", min=0.2, soft_max=3.0, precision=2,
+        default=_CAMERA_HEIGHT_M,
+        description="How high the camera was held above the floor: the scale estimate of captures without "
+                    "metric scale assumes this (metres)")
 
 
 class PlanarReconRunState(bpy.types.PropertyGroup):

@@ -153,6 +153,35 @@ def test_import_reports_reader_errors_naming_the_file(ext, scene, tmp_path):
     assert "PlanarRecon broken Cameras" not in bpy.data.collections
 
 
+def test_import_applies_the_capture_scale_settings(ext, scene, room, tmp_path):
+    """A COLMAP model in quarter metres: the scene's Capture Scale (or the camera height the
+    estimate assumes) makes the keyframe cameras metric; a metric capture ignores both."""
+    from tests.test_readers_formats import scale_matrix, scene as format_scene, write_colmap
+
+    root = write_colmap(tmp_path / "colmap", binary=True, model_from_engine=scale_matrix(0.25))
+    true_centres = format_scene()[0][:, :3, 3]
+
+    def distances(centres: np.ndarray) -> np.ndarray:  # pairwise: blind to the up estimate's turn
+        return np.linalg.norm(centres[:, None] - centres[None], axis=2)
+
+    def import_with(path, capture_scale, camera_height_m):
+        common.clean_scene()
+        settings = bpy.context.scene.planarrecon
+        settings.capture_scale, settings.camera_height_m = capture_scale, camera_height_m
+        assert bpy.ops.planarrecon.import_sequence(directory=str(path), create_cameras=True) == {"FINISHED"}
+        cams = sorted((o for o in bpy.data.objects if o.type == "CAMERA"), key=lambda o: o["frame_index"])
+        return [int(o["frame_index"]) for o in cams], np.array([o.matrix_world.translation for o in cams])
+
+    index, centres = import_with(root, 4.0, 1.5)
+    assert len(index) >= 2 and np.allclose(distances(centres), distances(true_centres[index]), atol=1e-6)
+    index, centres = import_with(root, 0.0, 1.4)  # the estimate, told the scene's true camera height
+    assert np.allclose(distances(centres), distances(true_centres[index]), rtol=0.03, atol=1e-3)
+    index, centres = import_with(root, 0.0, 1.5)  # the default height: 1.5 / 1.4 too large
+    assert np.allclose(distances(centres), 1.5 / 1.4 * distances(true_centres[index]), rtol=0.03, atol=1e-3)
+    index, centres = import_with(room[0], 4.0, 1.2)  # metric: the settings do not apply
+    assert np.allclose(centres, room[3][index][:, :3, 3], atol=1e-6)
+
+
 def test_import_without_cameras(ext, scene, room):
     assert bpy.ops.planarrecon.import_sequence(directory=str(room[0]), create_cameras=False) == {"FINISHED"}
     assert scene.planarrecon.sequence_path == str(room[0])
