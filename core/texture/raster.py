@@ -170,7 +170,9 @@ def render_planes(meshes: list, K: np.ndarray, pose: np.ndarray, width: int, hei
         grown = cv2.dilate(sub, erode_k)
         band = grown & ~cv2.erode(sub, erode_k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
         sub = grown
-        by, bx = np.nonzero(band)
+        finite = np.isfinite(t)  # t is inf where the ray misses the plane
+        by, bx = np.nonzero((band > 0) & finite)
+        sub[(band > 0) & ~finite] = 0
         if len(by):
             p2 = _plane_coords(bx + x0, by + y0, t[by, bx], fx, fy, cx, cy, o_c, fr.u_axis @ R, fr.v_axis @ R)
             inside = np.zeros(len(p2), bool)
