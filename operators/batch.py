@@ -19,7 +19,7 @@ from pathlib import Path
 import bpy
 
 from . import blender_objects as bo
-from .engine import EngineUnavailable, load_engine, select_keyframes
+from .engine import EngineUnavailable, EngineWithScaleSettings, load_engine, select_keyframes
 from .reconstruct import SceneApplier, produce
 
 GEOMETRIES = ("auto", "depth", "mvs", "neural")
@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geometry", choices=GEOMETRIES, default="auto", help="geometry backend (default: auto)")
     parser.add_argument("--device", choices=DEVICES, default="cpu", help="engine device (default: cpu)")
     parser.add_argument("--no-cameras", action="store_true", help="do not add the keyframe cameras")
+    parser.add_argument("--camera-height", type=float, default=None, metavar="M",
+                        help="captures without metric scale (COLMAP): the camera height above the floor "
+                             "their scale estimate assumes, metres (default 1.5)")
 
 
 def _write_json_atomic(path: Path, data) -> None:
@@ -95,11 +98,16 @@ def reconstruct_into_scene(scene: bpy.types.Scene, path: str, config, engine, cr
 
 
 def run_batch(sequences: list[str], out_dir: str, *, glb: bool = False, config=None, create_cameras: bool = True,
-              engine=None, log=print) -> dict:
-    """Reconstruct each sequence into its own .blend (and .glb); returns the summary (also summary.json)."""
+              engine=None, log=print, camera_height_m: float | None = None) -> dict:
+    """Reconstruct each sequence into its own .blend (and .glb); returns the summary (also summary.json).
+    camera_height_m: the scale estimate's camera height for captures without metric scale."""
+    from types import SimpleNamespace
+
     from ..core.config import ReconConfig
 
     config = config or ReconConfig()
+    if camera_height_m is not None and not 0 < camera_height_m < float("inf"):
+        raise ValueError(f"camera height must be a positive number of metres, not {camera_height_m}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -108,6 +116,8 @@ def run_batch(sequences: list[str], out_dir: str, *, glb: bool = False, config=N
         engine, engine_error = None, str(exc)
     else:
         engine_error = None
+        if camera_height_m is not None:
+            engine = EngineWithScaleSettings(engine, SimpleNamespace(capture_scale=0.0, camera_height_m=camera_height_m))
     used: set[str] = set()
     entries = []
     for seq_path in sequences:
@@ -158,7 +168,8 @@ def config_from_args(args):
 def run_args(args, engine=None) -> int:
     """Run a parsed command line; exit code 0 when every sequence succeeded, 1 otherwise."""
     summary = run_batch(args.sequences, args.out, glb=args.glb, config=config_from_args(args),
-                        create_cameras=not args.no_cameras, engine=engine)
+                        create_cameras=not args.no_cameras, engine=engine,
+                        camera_height_m=getattr(args, "camera_height", None))
     print(f"PlanarRecon: {summary['ok']} ok, {summary['failed']} failed; summary in "
           f"{Path(args.out) / 'summary.json'}")
     return 0 if summary["failed"] == 0 else 1

@@ -1,6 +1,7 @@
 """Headless batch inside Blender:
 
     blender -b -P <path>/batch_script.py -- SEQ... --out DIR [--glb] [--geometry auto] [--no-cameras]
+        [--camera-height M]
 
 Writes <name>.blend (and .glb) per sequence and summary.json into DIR; exits non-zero when any
 sequence failed (the others are still written). Uses the installed PlanarRecon extension when

@@ -142,3 +142,29 @@ def test_blender_script_entry_point(tmp_path):
     assert done.returncode == 1, done.stdout + done.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"] == 1 and str(tmp_path / "nothing") in summary["sequences"][0]["error"]
+
+
+def test_run_batch_gives_the_camera_height_to_captures_without_metric_scale(ext, rooms, tmp_path):
+    """--camera-height reaches the reader of a COLMAP capture, and not that of a metric one."""
+    import argparse
+
+    from tests.test_readers_formats import scale_matrix, write_colmap
+
+    batch = common.ext_module("operators.batch")
+    colmap = write_colmap(tmp_path / "colmap", binary=True, model_from_engine=scale_matrix(0.25))
+    calls = []
+
+    class Recorder:  # stops every sequence at the reader, after noting what it was given
+        def open_sequence(self, path, **options):
+            calls.append((str(path), options))
+            raise RuntimeError("stop here")
+
+    summary = batch.run_batch([str(colmap), str(rooms[0][0])], str(tmp_path / "out"), engine=Recorder(),
+                              log=lambda *_: None, camera_height_m=1.3)
+    assert summary["failed"] == 2 and all("stop here" in e["error"] for e in summary["sequences"])
+    assert calls[0] == (str(colmap), {"camera_height_m": 1.3}) and calls[-1] == (str(rooms[0][0]), {})
+    with pytest.raises(ValueError, match="camera height"):
+        batch.run_batch([str(colmap)], str(tmp_path / "out2"), engine=Recorder(), camera_height_m=0.0)
+    parser = argparse.ArgumentParser()
+    batch.add_arguments(parser)
+    assert parser.parse_args(["a", "--out", "o", "--camera-height", "1.2"]).camera_height == 1.2

@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geometry", choices=GEOMETRIES, default="auto", help="geometry backend (default: auto)")
     parser.add_argument("--device", choices=DEVICES, default="cpu", help="engine device (default: cpu)")
     parser.add_argument("--no-cameras", action="store_true", help="do not add the keyframe cameras")
+    parser.add_argument("--camera-height", type=float, default=None, metavar="M",
+                        help="captures without metric scale (COLMAP): the camera height above the floor "
+                             "their scale estimate assumes, metres (default 1.5)")
 
 
 def run(args: argparse.Namespace) -> int:
