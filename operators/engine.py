@@ -7,6 +7,7 @@ install, instead of an add-on that fails to enable.
 
 from __future__ import annotations
 
+import threading
 from types import SimpleNamespace
 
 from ..dependencies import describe_missing_module
@@ -66,6 +67,33 @@ def select_keyframes(poses, translation_m: float, rotation_deg: float) -> list[i
     except ModuleNotFoundError as exc:
         raise _explain(exc) from exc
     return select(poses, translation_m, rotation_deg)
+
+
+_preload_lock = threading.Lock()
+_preload_thread: threading.Thread | None = None
+
+
+def preload_engine_async(loader=None, extra=None) -> threading.Thread | None:
+    """Import the engine (torch, scipy, ...: seconds) in a background thread, once, so that the first
+    Reconstruct click does not freeze the UI while it imports. ``loader`` (default: load_engine) and
+    ``extra`` (a callable run after it, e.g. the worker's own imports) may fail: the click that needs
+    them then meets the same error and reports it. Returns the thread (None when one already ran)."""
+    global _preload_thread
+    with _preload_lock:
+        if _preload_thread is not None:
+            return None
+
+        def run() -> None:
+            try:
+                (loader or load_engine)()
+                if extra is not None:
+                    extra()
+            except Exception:  # noqa: BLE001 - reported by the operator that needs the engine
+                pass
+
+        _preload_thread = threading.Thread(target=run, name="planarrecon-preload", daemon=True)
+        _preload_thread.start()
+        return _preload_thread
 
 
 def scale_reader_options(path: str, settings) -> dict:

@@ -13,7 +13,7 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 
 from . import blender_objects as bo
-from .engine import EngineUnavailable, load_reader, select_keyframes, with_scale_settings
+from .engine import EngineUnavailable, load_reader, preload_engine_async, select_keyframes, with_scale_settings
 
 
 def import_sequence(context, path: str, create_cameras: bool, open_sequence=None, keyframe_selector=None):
@@ -82,6 +82,10 @@ class PLANARRECON_OT_import_sequence(bpy.types.Operator):
             return {"CANCELLED"}
         for message in list(getattr(sequence, "warnings", []))[:6]:  # e.g. the estimated scale, dropped frames
             self.report({"WARNING"}, message)
+        if not bpy.app.background:  # the user will reconstruct next: import the engine meanwhile
+            from .reconstruct import import_worker_modules
+
+            preload_engine_async(extra=import_worker_modules)
         extra = f", {len(keyframes)} keyframe cameras" if self.create_cameras else ""
         skipped = len(sequence.skipped_invalid_pose)
         self.report({"INFO"}, f"Imported {sequence.name}: {len(sequence)} frames"

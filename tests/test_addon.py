@@ -361,3 +361,39 @@ def test_real_engine_import_and_reconstruct(ext, scene, tmp_path):
     photo = cv2.imread(str(folder / "color" / f"{cam['frame_index']}.png")).astype(np.float32)
     baseline = np.abs(np.roll(photo, 6, axis=1) - photo).mean()
     assert rendered.std() > 20 and np.abs(rendered - photo).mean() < 0.6 * baseline
+
+
+def test_engine_preload_runs_once_in_the_background(ext):
+    """After an interactive import the engine is imported in a background thread, once; a failing
+    import is left for the operator that needs the engine to report."""
+    import threading
+
+    engine_mod = common.ext_module("operators.engine")
+    engine_mod._preload_thread = None
+    started, release, calls = threading.Event(), threading.Event(), []
+
+    def slow_loader():
+        calls.append(threading.current_thread().name)
+        started.set()
+        release.wait(5)
+
+    thread = engine_mod.preload_engine_async(loader=slow_loader, extra=lambda: calls.append("extra"))
+    assert started.wait(5) and thread is not None and thread is not threading.current_thread()
+    assert engine_mod.preload_engine_async(loader=slow_loader) is None    # one is running: no second
+    release.set()
+    thread.join(5)
+    assert calls == ["planarrecon-preload", "extra"]
+    engine_mod._preload_thread = None
+
+    def broken():
+        raise ModuleNotFoundError("No module named 'torch'", name="torch")
+
+    escaped = []
+    hook, threading.excepthook = threading.excepthook, lambda args: escaped.append(args.exc_type)
+    try:
+        thread = engine_mod.preload_engine_async(loader=broken)
+        thread.join(5)
+    finally:
+        threading.excepthook = hook
+        engine_mod._preload_thread = None
+    assert not thread.is_alive() and escaped == []
