@@ -174,9 +174,11 @@ def test_import_applies_the_capture_scale_settings(ext, scene, room, tmp_path):
 
     index, centres = import_with(root, 4.0, 1.5)
     assert len(index) >= 2 and np.allclose(distances(centres), distances(true_centres[index]), atol=1e-6)
-    index, centres = import_with(root, 0.0, 1.4)  # the estimate, told the scene's true camera height
+    with pytest.warns(UserWarning, match="estimated [0-9.]+ m per unit"):  # the estimate says so
+        index, centres = import_with(root, 0.0, 1.4)  # told the scene's true camera height
     assert np.allclose(distances(centres), distances(true_centres[index]), rtol=0.03, atol=1e-3)
-    index, centres = import_with(root, 0.0, 1.5)  # the default height: 1.5 / 1.4 too large
+    with pytest.warns(UserWarning, match="assumed 1.50 m"):
+        index, centres = import_with(root, 0.0, 1.5)  # the default height: 1.5 / 1.4 too large
     assert np.allclose(distances(centres), 1.5 / 1.4 * distances(true_centres[index]), rtol=0.03, atol=1e-3)
     index, centres = import_with(room[0], 4.0, 1.2)  # metric: the settings do not apply
     assert np.allclose(centres, room[3][index][:, :3, 3], atol=1e-6)
