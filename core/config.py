@@ -124,6 +124,10 @@ class MeshConfig:
     min_hole_area_m2: float = 0.05
     #: at most this many holes (the largest) per plane
     max_holes: int = 8
+    #: fill the parts of a plane hidden behind other planes (the floor under a bed, the wall behind
+    #: a wardrobe): within the support's convex hull, where another plane lies up to this far in
+    #: front of it and none behind it (an opening the cameras saw through), metres; 0 = off
+    fill_hidden_m: float = 1.5
     #: disconnected parts of a plane's support (a floor on both sides of a bed) are meshed when at
     #: least this large, square metres; the largest part always is
     min_part_area_m2: float = 0.15

@@ -88,6 +88,7 @@ class PLANARRECON_PT_settings(bpy.types.Panel):
         col.prop(settings, "lowpoly_tolerance_m")
         col.prop(settings, "texel_size_m")
         col.prop(settings, "max_texture_px")
+        col.prop(settings, "fill_hidden")
         layout.prop(settings, "create_cameras")
         col = layout.column(align=True, heading="Capture Scale")
         col.prop(settings, "capture_scale", text="Metres per Unit")

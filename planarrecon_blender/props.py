@@ -59,6 +59,10 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
     lowpoly_tolerance_m: FloatProperty(
         name="Low-Poly Tolerance", subtype="DISTANCE", unit="LENGTH", min=0.0, soft_max=0.2, precision=3,
         default=_MESH.lowpoly_tolerance_m, description="How far a simplified plane outline may deviate (metres)")
+    fill_hidden: BoolProperty(
+        name="Fill Hidden Areas", default=True,
+        description="Close the parts of planes hidden behind other planes (the floor under a bed, the wall "
+                    "behind a wardrobe); openings the cameras saw through stay open")
     create_cameras: BoolProperty(
         name="Create Cameras", default=True,
         description="On import, add one camera per keyframe with its image as background")
@@ -87,7 +91,8 @@ def recon_config_from_settings(settings, geometry: str | None = None, device: st
 
     mesh = dataclasses.replace(_MESH, lowpoly_tolerance_m=float(settings.lowpoly_tolerance_m),
                                texel_size_m=float(settings.texel_size_m),
-                               max_texture_px=int(settings.max_texture_px))
+                               max_texture_px=int(settings.max_texture_px),
+                               fill_hidden_m=_MESH.fill_hidden_m if getattr(settings, "fill_hidden", True) else 0.0)
     return dataclasses.replace(
         ReconConfig(),
         geometry=(geometry or settings.geometry).lower(),

@@ -265,6 +265,10 @@ def test_reconstruct_operator_arguments_override_scene_settings(ext, scene, room
     bpy.ops.planarrecon.reconstruct(geometry="DEPTH", device="CUDA")
     assert (seen[0].geometry, seen[0].device, seen[0].voxel_size_m) == ("mvs", "cpu", pytest.approx(0.05))
     assert (seen[1].geometry, seen[1].device) == ("depth", "cuda")
+    assert seen[0].mesh.fill_hidden_m > 0
+    scene.planarrecon.fill_hidden = False
+    bpy.ops.planarrecon.reconstruct()
+    assert seen[2].mesh.fill_hidden_m == 0.0
 
 
 def test_reconstruct_is_undoable(ext, scene, room, fake_engine):

@@ -320,3 +320,37 @@ def test_outline_parts_largest_first_and_small_ones_dropped():
     assert o.dropped_area_m2 == pytest.approx(0.04, rel=0.5)
     o = support_outline(pts, 0.04)
     assert not o.parts and o.dropped_area_m2 == pytest.approx(0.53, rel=0.15)
+
+
+def test_parts_of_a_plane_hidden_by_other_planes_are_filled_but_openings_seen_through_stay():
+    """A floor whose middle lies under a bed (the bed top 0.5 m above it): the floor is one polygon
+    under the bed too. The same gap with nothing above it stays a gap; a doorway in a wall with a
+    table in front of it stays open where the room behind was seen through it."""
+    up = floor_quad(4.0, 3.0)
+    floor_pts = quad_points(up, holes=[(1.0, 3.0, 0.5, 2.0)])            # 2 x 1.5 m hidden by the bed
+    bed = Quad(2, up.origin + np.array([1.0, 0.5, 0.5]), up.u_axis, up.v_axis, 2.0, 1.5, np.zeros((8, 8, 3), np.uint8))
+    floor = Plane(1, up.normal, up.offset, floor_pts, float(len(floor_pts)))
+    bed_plane = planes_from_quads([bed])[0]
+    meshes = {m.plane_id: m for m in build_plane_meshes([floor, bed_plane], MeshConfig())}
+    assert len(meshes[1].outline) == 1 and not meshes[1].more_outlines        # no hole left
+    assert meshes[1].area == pytest.approx(4.0 * 3.0, rel=0.03)
+    (alone,) = build_plane_meshes([floor], MeshConfig())                         # nothing above: the hole stays
+    assert alone.area == pytest.approx(4.0 * 3.0 - 2.0 * 1.5, rel=0.04)
+    (off,) = [m for m in build_plane_meshes([floor, bed_plane], MeshConfig(fill_hidden_m=0.0)) if m.plane_id == 1]
+    assert off.area == pytest.approx(alone.area, rel=1e-6)
+    # a wall (facing -y, the room at y < 3) with a 1 x 2 m doorway; a cabinet front 0.4 m in front of
+    # the doorway's lower half; the next room's far wall seen through the doorway, 2 m behind
+    wall_q = Quad(3, np.array([0.0, 3.0, 0.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 4.0, 2.5,
+                  np.zeros((8, 8, 3), np.uint8))
+    wall_pts = quad_points(wall_q, holes=[(1.5, 2.5, -1, 2.0)])
+    wall = Plane(3, np.array([0, -1.0, 0]), 3.0, wall_pts, float(len(wall_pts)))
+    cabinet = Quad(4, np.array([1.2, 2.6, 0.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 1.6, 1.0,
+                   np.zeros((8, 8, 3), np.uint8))
+    beyond = Quad(5, np.array([1.5, 4.0, 0.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 1.0, 2.0,
+                  np.zeros((8, 8, 3), np.uint8))
+    cab_plane = Plane(4, np.array([0, -1.0, 0]), 2.6, quad_points(cabinet), 1.0)
+    far_plane = Plane(5, np.array([0, -1.0, 0]), 4.0, quad_points(beyond), 1.0)
+    (w,) = [m for m in build_plane_meshes([wall, cab_plane, far_plane], MeshConfig()) if m.plane_id == 3]
+    assert len(w.outline) >= 1 and w.area == pytest.approx(4.0 * 2.5 - 1.0 * 2.0, rel=0.05)
+    (w_closed,) = [m for m in build_plane_meshes([wall, cab_plane], MeshConfig()) if m.plane_id == 3]
+    assert w_closed.area > w.area + 0.8                                          # nothing seen behind: filled behind the cabinet

@@ -414,7 +414,7 @@ def test_reconstruct_command_summary_and_max_frames(tmp_path, capsys, stand_in_c
 
     stand_in_command["seq"] = room_sequence(30)
     rc = main(["reconstruct", "mem", "--out", str(tmp_path), "--quiet", "--max-frames", "20", "--voxel-size", "0.05",
-               "--save-surface"])
+               "--save-surface", "--no-fill-hidden"])
     assert rc == 0
     surf = np.load(tmp_path / "surface.npz")
     assert surf["points"].shape == surf["normals"].shape and len(surf["points"]) > 1000
@@ -423,6 +423,7 @@ def test_reconstruct_command_summary_and_max_frames(tmp_path, capsys, stand_in_c
     assert "planes (" in text and "from 20/20 frames (complete)" in text and "per keyframe" in text
     js = json.loads((tmp_path / "planes.json").read_text())
     assert js["config"]["voxel_size_m"] == 0.05 and js["config"]["max_frames"] == 20
+    assert js["config"]["mesh"]["fill_hidden_m"] == 0.0
     assert max(js["keyframe_indices"]) < 20 and len(js["planes"]) > 0
 
 

@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="texture resolution, metres per texel (0.01)")
     parser.add_argument("--lowpoly-tolerance", type=float, default=None, metavar="M",
                         help="polygon simplification tolerance, metres (0.03)")
+    parser.add_argument("--no-fill-hidden", action="store_true",
+                        help="leave the parts of planes hidden behind other planes (the floor under a bed) open")
     parser.add_argument("--texture-report", action="store_true",
                         help="also write texture_quality.json: PSNR/SSIM of the textured planes in held-out "
                              "(non-key) frames, triangles per plane, texturing time")
@@ -79,6 +81,8 @@ def config_from_args(args: argparse.Namespace):
         if not args.lowpoly_tolerance > 0:
             raise SystemExit("planarrecon reconstruct: --lowpoly-tolerance must be positive")
         cfg.mesh.lowpoly_tolerance_m = float(args.lowpoly_tolerance)
+    if getattr(args, "no_fill_hidden", False):
+        cfg.mesh.fill_hidden_m = 0.0
     return cfg
 
 

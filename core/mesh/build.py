@@ -27,6 +27,9 @@ _MAX_TOLERANCE_STEPS = 10
 _WALL_AXIS_PRIOR_DEG = 3.0
 #: |normal_z| below this counts as a vertical plane
 _VERTICAL_NZ = 0.1
+#: points nearer a plane than this (metres) are neither in front of it nor behind it (its own
+#: neighbourhood: touching planes, noise)
+_FILL_MIN_GAP_M = 0.08
 
 
 def _bounding_rectangle(ring: np.ndarray) -> np.ndarray:
@@ -109,17 +112,41 @@ def polygon_mesh(poly: PlanePolygon, config: MeshConfig, more_parts: list[PlaneP
                      outline=[b.to_3d(r) for r in rings], more_outlines=more_outlines)
 
 
+def _all_support_points(planes: list[Plane]) -> tuple[np.ndarray, np.ndarray]:
+    """Every plane's support points (N, 3) world metres and the id of the plane each belongs to."""
+    chunks = [np.asarray(p.points, float).reshape(-1, 3) for p in planes]
+    if not chunks or not sum(len(c) for c in chunks):
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    owner = np.concatenate([np.full(len(c), int(p.id), np.int64) for c, p in zip(chunks, planes)])
+    return np.concatenate(chunks), owner
+
+
+def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndarray, reach_m: float):
+    """Other planes' support points up to ``reach_m`` in front of ``plane`` (its normal's side, where
+    the cameras were) and behind it, in the plane's 2-D coordinates; (None, None) when off."""
+    if reach_m <= 0 or len(points) == 0:
+        return None, None
+    n = np.asarray(plane.normal, float) / np.linalg.norm(plane.normal)
+    signed = points @ n + float(plane.offset) / np.linalg.norm(plane.normal)
+    other = owner != int(plane.id)
+    front = other & (signed > _FILL_MIN_GAP_M) & (signed <= reach_m)
+    behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
+    return basis.to_2d(points[front]), basis.to_2d(points[behind])
+
+
 def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMesh]:
     """One low-poly, triangulated, UV-mapped mesh per plane (planes with fewer than 3 support
     points are skipped). Vertices in world metres; faces counter-clockwise seen from the normal."""
     polys = []
+    all_points, owner = _all_support_points(planes)
     for plane in planes:
         pts = np.asarray(plane.points, float).reshape(-1, 3)
         if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
             continue
         basis = plane_basis(plane.normal, plane.offset)
+        hidden, seen_through = _in_front_and_behind(plane, basis, all_points, owner, config.fill_hidden_m)
         outline = support_outline(basis.to_2d(pts), config.support_spacing_m, config.close_gaps_m,
-                                  config.min_hole_area_m2, config.min_part_area_m2)
+                                  config.min_hole_area_m2, config.min_part_area_m2, hidden, seen_through)
         if outline is None:
             log.debug("plane %d: too few support points for an outline", plane.id)
             continue

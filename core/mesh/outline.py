@@ -65,11 +65,17 @@ def _contour_to_metres(contour: np.ndarray, origin_m: np.ndarray, cell_m: float)
 
 
 def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
-                    min_hole_area_m2: float = 0.02, min_part_area_m2: float | None = None) -> RasterOutline | None:
+                    min_hole_area_m2: float = 0.02, min_part_area_m2: float | None = None,
+                    hidden_2d: np.ndarray | None = None, seen_through_2d: np.ndarray | None = None
+                    ) -> RasterOutline | None:
     """Outline of points (N, 2) plane metres. ``spacing_m``: support spacing (estimated when None);
     ``close_m``: gaps up to about this wide are bridged; holes under ``min_hole_area_m2`` are filled;
     parts other than the largest are kept (in ``parts``) when at least ``min_part_area_m2`` large
-    (None: only the largest part). None when there are fewer than 3 points."""
+    (None: only the largest part). ``hidden_2d``: other surfaces' points in front of the plane,
+    projected onto it (plane metres): within the convex hull of the support, a region they cover
+    is a part of the plane the cameras could not see (the floor under a bed, the wall behind a
+    wardrobe) and is filled, except where ``seen_through_2d`` (points behind the plane: an opening
+    the cameras saw through) lies. None when there are fewer than 3 points."""
     p = np.asarray(points_2d, float).reshape(-1, 2)
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < 3:
@@ -95,6 +101,8 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
     if close_px > 1:
         k = close_px + 1 - close_px % 2
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    if hidden_2d is not None and len(hidden_2d):
+        mask = _fill_hidden(mask, origin, cell, foot, hidden_2d, seen_through_2d)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n < 2:
         return None
@@ -110,6 +118,32 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
     main.dropped_area_m2 = float(areas.sum() - sum(areas[k - 1] for k in kept))
     main.parts = outlines[1:]
     return main
+
+
+def _footprint_raster(points_2d: np.ndarray, shape: tuple[int, int], origin: np.ndarray, cell: float,
+                      foot: int) -> np.ndarray:
+    """uint8 raster of the cells points (N, 2) fall in (outside points ignored), dilated by ``foot``."""
+    out = np.zeros(shape, np.uint8)
+    p = np.asarray(points_2d, float).reshape(-1, 2)
+    idx = np.floor((p[np.isfinite(p).all(1)] - origin) / cell).astype(np.int64)
+    ok = (idx[:, 0] >= 0) & (idx[:, 1] >= 0) & (idx[:, 0] < shape[1]) & (idx[:, 1] < shape[0])
+    out[idx[ok, 1], idx[ok, 0]] = 1
+    return cv2.dilate(out, np.ones((foot, foot), np.uint8)) if foot > 1 else out
+
+
+def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, hidden_2d: np.ndarray,
+                 seen_through_2d: np.ndarray | None) -> np.ndarray:
+    """``mask`` plus the cells inside its convex hull that ``hidden_2d`` covers and ``seen_through_2d`` does not."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 3:
+        return mask
+    hull_mask = np.zeros_like(mask)
+    hull = cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))
+    cv2.fillConvexPoly(hull_mask, hull, 1)
+    fill = hull_mask & _footprint_raster(hidden_2d, mask.shape, origin, cell, foot)
+    if seen_through_2d is not None and len(seen_through_2d):
+        fill &= 1 - _footprint_raster(seen_through_2d, mask.shape, origin, cell, 3 * foot)
+    return mask | fill
 
 
 def _part_outline(part: np.ndarray, origin: np.ndarray, cell: float, min_hole_area_m2: float) -> RasterOutline | None:
