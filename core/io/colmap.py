@@ -595,7 +595,7 @@ def open_colmap_sequence(
             report["scale_from_depth"] = s
         else:
             warnings_list.append(f"could not take the scale from the depth maps ({samples} usable sparse-point "
-                                 "samples); model units are taken as metres")
+                                 "samples)")
     unscaled_warning = ""
     if scale is None:
         scale = 1.0
