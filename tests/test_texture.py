@@ -325,3 +325,26 @@ if __name__ == "__main__":  # timing: python -m tests.test_texture [width height
     print(f"build {t1 - t0:.2f} s, bake {t2 - t1:.2f} s, total {t2 - t0:.2f} s")
     print(f"outer vertices per plane: {sorted({len(m.outline[0]) for m in meshes})}")
     print(f"held-out PSNR dB: min {min(psnrs):.2f} mean {np.mean(psnrs):.2f}")
+
+
+def test_a_view_that_sees_only_the_second_part_of_a_plane_textures_it():
+    """A floor seen in two parts (a 1.2 m gap between them that nobody saw); the one view looks
+    straight down at the smaller part only. Its texels get the floor's colour there (blue) from that
+    view, although the larger part is outside the view."""
+    from tests.scenes import look_at
+    from tests.test_mesh import quad_points
+    from planarrecon_blender.core.planes import Plane
+
+    tex = np.zeros((16, 16, 3), np.uint8)
+    tex[:, :8] = (200, 30, 30)
+    tex[:, 8:] = (30, 30, 200)
+    q = Quad(1, np.zeros(3), np.eye(3)[0], np.eye(3)[1], 4.0, 2.0, tex)
+    pts = quad_points(q, holes=[(1.6, 2.8, -1, 3)])
+    plane = Plane(1, np.array([0, 0, 1.0]), 0.0, pts, float(len(pts)))
+    (mesh,) = build_plane_meshes([plane], MeshConfig(texel_size_m=0.02))
+    assert len(mesh.more_outlines) == 1
+    pose = look_at(np.array([3.4, 1.0, 1.2]), np.array([3.4, 1.0, 0.0]), up=(0, 1, 0))
+    seq = MemorySequence([q], pose[None], 120, 90)
+    bake_textures([mesh], seq, [0], MeshConfig(texel_size_m=0.02))
+    blue = (mesh.image[..., 2] > 150) & (mesh.image[..., 0] < 80)
+    assert blue.sum() > 0.5 * (1.2 * 2.0) / 0.02 ** 2 * 0.5, blue.sum()   # most of the seen part's texels

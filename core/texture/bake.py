@@ -57,7 +57,7 @@ class _PlaneTexels:
     cols: np.ndarray            # (T,) texel columns
     points: np.ndarray          # (T, 3) float32 world metres
     coarse: np.ndarray          # (T,) bool: texels used for the exposure gains
-    outer: np.ndarray           # (K, 3) outer outline, world metres
+    outer: np.ndarray           # (K, 3) convex ring around all parts' outlines, world metres
     colour_sum: np.ndarray      # (T, 3) float32
     weight_sum: np.ndarray      # (T,) float32
     front_weight: float = 0.0
@@ -84,7 +84,8 @@ def _plane_texels(mesh: PlaneMesh, config: MeshConfig) -> _PlaneTexels:
     fr = mesh_frame(mesh)
     layout = texture_layout(mesh.uv_metric, config.texel_size_m, config.max_texture_px, config.texture_padding_px)
     parts = mesh_parts_2d(mesh, fr)
-    outer = parts[0][0]
+    # one ring around every part (their convex hull): what a view must see for the plane to be in view
+    outer = cv2.convexHull(np.concatenate([o for o, _ in parts]).astype(np.float32)).reshape(-1, 2).astype(float)
     mask = np.zeros((layout.height, layout.width), np.uint8)
     for part_outer, holes in parts:  # one fill per part: its holes cut only that part
         part = np.zeros_like(mask)
