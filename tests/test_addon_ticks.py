@@ -17,7 +17,9 @@ bpy = pytest.importorskip("bpy")
 
 from tests import test_addon_common as common  # noqa: E402
 from tests.test_addon_common import FakeEvent  # noqa: E402
-from tests.test_addon_modal import make_operator  # noqa: E402
+# the modal tests' fixtures: ``rec`` (the operator module, interactive) and ``scene`` (this module's
+# room imported into a clean scene; ``room`` below resolves for them here)
+from tests.test_addon_modal import make_operator, rec, scene  # noqa: E402,F401
 
 N_PLANES = 60
 
@@ -30,20 +32,6 @@ def ext():
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
     return common.write_room_sequence(tmp_path_factory.mktemp("seq") / "room", n_frames=8)
-
-
-@pytest.fixture
-def rec(ext, monkeypatch):
-    module = common.ext_module("operators.reconstruct")
-    monkeypatch.setattr(module, "is_headless", lambda context: False)
-    return module
-
-
-@pytest.fixture
-def scene(ext, room):
-    scene = common.clean_scene()
-    bpy.ops.planarrecon.import_sequence(directory=str(room[0]), create_cameras=False)
-    return scene
 
 
 def many_quads(quads, n: int) -> list:
