@@ -123,7 +123,9 @@ def _all_support_points(planes: list[Plane]) -> tuple[np.ndarray, np.ndarray]:
 
 def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndarray, reach_m: float):
     """Other planes' support points up to ``reach_m`` in front of ``plane`` (its normal's side, where
-    the cameras were) and behind it, in the plane's 2-D coordinates; (None, None) when off."""
+    the cameras were: plane normals come from the fused surface's, which point into free space) and
+    behind it, in the plane's 2-D coordinates; (None, None) when off. A plane whose normal points
+    the other way gets no filling where furniture stands in front of it, as that lies "behind"."""
     if reach_m <= 0 or len(points) == 0:
         return None, None
     n = np.asarray(plane.normal, float) / np.linalg.norm(plane.normal)
