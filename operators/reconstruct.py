@@ -121,7 +121,12 @@ def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled
             return
         result = reconstructor.result
         planes = list(result.planes)
-        meshes = list(engine.build_plane_meshes(planes, config.mesh))
+        import numpy as np
+
+        keys = list(result.keyframe_indices)
+        poses = getattr(sequence, "poses", None)
+        centres = np.asarray(poses, float)[keys, :3, 3] if keys and poses is not None else None
+        meshes = list(engine.build_plane_meshes(planes, config.mesh, camera_centres_m=centres))
         if bake and meshes:
             baked = engine.bake_textures(meshes, sequence, list(result.keyframe_indices), config.mesh)
             if baked is not None:

@@ -206,6 +206,9 @@ def test_reconstruct_builds_textured_plane_objects(ext, scene, room, fake_engine
     obs = _plane_objects()
     by_id = {q.plane_id: q for q in quads}
     assert [o["plane_id"] for o in obs] == sorted(by_id)  # the spurious plane 999 was removed again
+    centres = fake_engine.camera_centres                   # the final meshes knew the keyframe cameras
+    assert centres.ndim == 2 and centres.shape[1] == 3 and len(centres) >= 1
+    assert all(np.isclose(np.linalg.norm(poses[:, :3, 3] - c, axis=1), 0, atol=1e-9).any() for c in centres)
     assert [o.name for o in obs] == [f"Plane.{i:03d}" for i in sorted(by_id)]
     for ob in obs:
         q = by_id[ob["plane_id"]]

@@ -213,7 +213,9 @@ class FakeEngine:
             if self.gate is not None:
                 self.gate.wait(timeout=10)
 
-    def build_plane_meshes(self, planes, mesh_config):
+    def build_plane_meshes(self, planes, mesh_config, camera_centres_m=None):
+        if camera_centres_m is not None:
+            self.camera_centres = camera_centres_m  # the final meshes get the keyframe cameras
         PlaneMesh = self.core("planes").PlaneMesh
         self.threads.add(threading.current_thread().name)
         out = []

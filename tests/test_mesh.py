@@ -354,3 +354,19 @@ def test_parts_of_a_plane_hidden_by_other_planes_are_filled_but_openings_seen_th
     assert len(w.outline) >= 1 and w.area == pytest.approx(4.0 * 2.5 - 1.0 * 2.0, rel=0.05)
     (w_closed,) = [m for m in build_plane_meshes([wall, cab_plane], MeshConfig()) if m.plane_id == 3]
     assert w_closed.area > w.area + 0.8                                          # nothing seen behind: filled behind the cabinet
+
+
+def test_hidden_filling_takes_the_front_from_the_cameras():
+    """The bed-over-floor case with the floor's normal pointing down: with the cameras (above the
+    floor) the front is found all the same and the floor is closed under the bed; without them the
+    normal's side (below) is taken as the front, where nothing hides the floor."""
+    up = floor_quad(4.0, 3.0)
+    floor_pts = quad_points(up, holes=[(1.0, 3.0, 0.5, 2.0)])
+    bed = Quad(2, up.origin + np.array([1.0, 0.5, 0.5]), up.u_axis, up.v_axis, 2.0, 1.5, np.zeros((8, 8, 3), np.uint8))
+    down = Plane(1, -up.normal, -up.offset, floor_pts, float(len(floor_pts)))
+    planes = [down, planes_from_quads([bed])[0]]
+    cameras = np.array([[1.0, 1.0, 1.5], [3.0, 2.0, 1.4], [2.0, 0.5, 1.6]])
+    (with_cams,) = [m for m in build_plane_meshes(planes, MeshConfig(), cameras) if m.plane_id == 1]
+    assert with_cams.area == pytest.approx(4.0 * 3.0, rel=0.03)
+    (no_cams,) = [m for m in build_plane_meshes(planes, MeshConfig()) if m.plane_id == 1]
+    assert no_cams.area == pytest.approx(4.0 * 3.0 - 2.0 * 1.5, rel=0.04)

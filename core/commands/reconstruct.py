@@ -156,6 +156,15 @@ def write_textured_outputs(meshes, sequence, result, out_dir, report: bool = Fal
     return written
 
 
+def keyframe_centres(sequence, keyframe_indices) -> "np.ndarray | None":
+    """(K, 3) world metres: the centres of the keyframe cameras (None without keyframes)."""
+    import numpy as np
+
+    if not len(keyframe_indices):
+        return None
+    return np.asarray(sequence.poses, float)[list(keyframe_indices), :3, 3]
+
+
 def reader_options(args: argparse.Namespace) -> dict:
     """Keyword arguments for the sequence's reader from the command line. Scale options are
     passed only to readers of captures without metric scale (the others are metric); given to
@@ -233,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     result = reconstructor.result
     if interrupted:
         print(f"interrupted: writing the {len(result.planes)} planes built so far", file=sys.stderr)
-    meshes, _source = build_meshes(result.planes, cfg.mesh)
+    meshes, _source = build_meshes(result.planes, cfg.mesh, keyframe_centres(sequence, result.keyframe_indices))
     paths = write_outputs(result, args.out, meshes)
     if not args.no_texture and meshes and result.keyframe_indices:
         paths.update(write_textured_outputs(meshes, sequence, result, args.out, args.texture_report))

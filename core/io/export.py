@@ -131,9 +131,11 @@ def fallback_plane_mesh(plane: Plane) -> PlaneMesh | None:
                      uv=((ring_uv - lo) / span).astype(np.float32), uv_metric=ring_uv - lo, outline=[verts.copy()])
 
 
-def build_meshes(planes: list[Plane], mesh_config: Any = None) -> tuple[list[PlaneMesh], str]:
+def build_meshes(planes: list[Plane], mesh_config: Any = None,
+                 camera_centres_m: np.ndarray | None = None) -> tuple[list[PlaneMesh], str]:
     """Plane polygons: core.mesh's ``build_plane_meshes`` when it is available (``mesh_config`` default:
-    MeshConfig()), else the convex-hull fallback. Returns (meshes, source) with source 'core.mesh' or 'fallback-convex-hull'."""
+    MeshConfig(); ``camera_centres_m``: the keyframe cameras, see there), else the convex-hull
+    fallback. Returns (meshes, source) with source 'core.mesh' or 'fallback-convex-hull'."""
     try:
         from ..mesh.build import build_plane_meshes
     except ImportError:
@@ -143,7 +145,7 @@ def build_meshes(planes: list[Plane], mesh_config: Any = None) -> tuple[list[Pla
         from ..config import MeshConfig
 
         mesh_config = MeshConfig()
-    return list(build_plane_meshes(planes, mesh_config)), "core.mesh"
+    return list(build_plane_meshes(planes, mesh_config, camera_centres_m)), "core.mesh"
 
 
 # ----------------------------------------------------------------------------- labels

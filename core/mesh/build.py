@@ -121,24 +121,31 @@ def _all_support_points(planes: list[Plane]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(chunks), owner
 
 
-def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndarray, reach_m: float):
-    """Other planes' support points up to ``reach_m`` in front of ``plane`` (its normal's side, where
-    the cameras were: plane normals come from the fused surface's, which point into free space) and
-    behind it, in the plane's 2-D coordinates; (None, None) when off. A plane whose normal points
-    the other way gets no filling where furniture stands in front of it, as that lies "behind"."""
+def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndarray, reach_m: float,
+                         camera_centres_m: np.ndarray | None = None):
+    """Other planes' support points up to ``reach_m`` in front of ``plane`` and behind it, in the
+    plane's 2-D coordinates; (None, None) when off. The front is the side most of the cameras
+    (``camera_centres_m``, (K, 3) world metres) are on; without cameras, the normal's side (the
+    fused surface's normals point into free space, towards the cameras)."""
     if reach_m <= 0 or len(points) == 0:
         return None, None
-    n = np.asarray(plane.normal, float) / np.linalg.norm(plane.normal)
-    signed = points @ n + float(plane.offset) / np.linalg.norm(plane.normal)
+    scale = np.linalg.norm(plane.normal)
+    n, d = np.asarray(plane.normal, float) / scale, float(plane.offset) / scale
+    if camera_centres_m is not None and len(camera_centres_m) and np.median(camera_centres_m @ n + d) < 0:
+        n, d = -n, -d
+    signed = points @ n + d
     other = owner != int(plane.id)
     front = other & (signed > _FILL_MIN_GAP_M) & (signed <= reach_m)
     behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
     return basis.to_2d(points[front]), basis.to_2d(points[behind])
 
 
-def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMesh]:
+def build_plane_meshes(planes: list[Plane], config: MeshConfig,
+                       camera_centres_m: np.ndarray | None = None) -> list[PlaneMesh]:
     """One low-poly, triangulated, UV-mapped mesh per plane (planes with fewer than 3 support
-    points are skipped). Vertices in world metres; faces counter-clockwise seen from the normal."""
+    points are skipped). Vertices in world metres; faces counter-clockwise seen from the normal.
+    ``camera_centres_m`` (K, 3): the keyframe cameras, which tell each plane's front side for the
+    filling of hidden parts (``config.fill_hidden_m``)."""
     polys = []
     all_points, owner = _all_support_points(planes)
     for plane in planes:
@@ -146,7 +153,8 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig) -> list[PlaneMes
         if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
             continue
         basis = plane_basis(plane.normal, plane.offset)
-        hidden, seen_through = _in_front_and_behind(plane, basis, all_points, owner, config.fill_hidden_m)
+        hidden, seen_through = _in_front_and_behind(plane, basis, all_points, owner, config.fill_hidden_m,
+                                                    camera_centres_m)
         outline = support_outline(basis.to_2d(pts), config.support_spacing_m, config.close_gaps_m,
                                   config.min_hole_area_m2, config.min_part_area_m2, hidden, seen_through)
         if outline is None:
