@@ -101,10 +101,8 @@ def scale_reader_options(path: str, settings) -> dict:
     per unit, 0 = from depth or estimated; ``camera_height_m``: the estimate's camera height) for
     the capture at ``path``. Only readers of captures without metric scale (COLMAP,
     transforms.json) take them; for metric captures, and at the defaults, this is {}."""
-    import inspect
-
     from ..core.io.metric_scale import DEFAULT_CAMERA_HEIGHT_M
-    from ..core.io.open import detect_layout
+    from ..core.io.open import reader_options_accepted
 
     options = {}
     scale = float(getattr(settings, "capture_scale", 0.0) or 0.0)
@@ -113,11 +111,7 @@ def scale_reader_options(path: str, settings) -> dict:
         options["scale"] = scale
     if abs(height - DEFAULT_CAMERA_HEIGHT_M) > 1e-6:
         options["camera_height_m"] = height
-    if not options:
-        return {}
-    layout = detect_layout(path)
-    accepted = set(inspect.signature(layout.opener).parameters) if layout is not None else set()
-    return {k: v for k, v in options.items() if k in accepted}
+    return reader_options_accepted(path, options) if options else {}
 
 
 def with_scale_settings(open_sequence, settings):

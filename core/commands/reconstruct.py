@@ -169,10 +169,8 @@ def reader_options(args: argparse.Namespace) -> dict:
     """Keyword arguments for the sequence's reader from the command line. Scale options are
     passed only to readers of captures without metric scale (the others are metric); given to
     any other reader they are an error, as they would be silently ignored."""
-    import inspect
-
     from ..errors import InputError
-    from ..io.open import detect_layout
+    from ..io.open import detect_layout, reader_options_accepted
 
     options: dict = {"estimate_up": False} if args.no_upright else {}
     for flag, value in (("--scale", args.scale), ("--camera-height", args.camera_height)):
@@ -183,8 +181,7 @@ def reader_options(args: argparse.Namespace) -> dict:
         scale_options["estimate_scale"] = False
     if scale_options:
         layout = detect_layout(args.sequence)
-        accepted = set(inspect.signature(layout.opener).parameters) if layout is not None else set()
-        if layout is not None and not set(scale_options) <= accepted:
+        if layout is not None and reader_options_accepted(args.sequence, scale_options) != scale_options:
             raise InputError(f"--scale / --camera-height / --no-scale-estimate apply to captures without metric "
                              f"scale (COLMAP, transforms.json); a {layout.name} capture is already metric",
                              args.sequence)

@@ -56,6 +56,18 @@ def detect_layout(path: str | Path) -> Layout | None:
     return None
 
 
+def reader_options_accepted(path: str | Path, options: dict[str, Any]) -> dict[str, Any]:
+    """The subset of ``options`` that the reader of the layout at ``path`` takes as keyword
+    arguments ({} when no layout is recognised): e.g. ``scale`` only for formats without metric scale."""
+    import inspect
+
+    layout = detect_layout(path)
+    if layout is None:
+        return {}
+    accepted = set(inspect.signature(layout.opener).parameters)
+    return {k: v for k, v in options.items() if k in accepted}
+
+
 def open_sequence(path: str | Path, **kwargs: Any) -> FrameSequence:
     """Open the posed sequence at ``path`` with the reader of its layout; ``kwargs`` go to that
     reader (e.g. estimate_up=False). A path to a sequence's own subfolder (e.g. scene/color)
