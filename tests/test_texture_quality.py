@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from planarrecon_blender.core.texture.preview import masked_psnr, masked_ssim
+from planarrecon_blender.core.texture.preview import exposure_matched, masked_psnr, masked_ssim
 
 
 def test_ssim_is_one_for_identical_images_and_drops_with_noise():
@@ -26,3 +26,18 @@ def test_ssim_and_psnr_use_only_the_masked_pixels():
     assert masked_psnr(a, b, mask) == float("inf")
     assert masked_ssim(a, b, mask) > 0.999
     assert np.isnan(masked_ssim(a, b, np.zeros_like(mask)))
+
+
+def test_exposure_matching_removes_a_per_channel_gain_but_not_texture_error():
+    rng = np.random.default_rng(1)
+    frame = rng.uniform(40, 200, (30, 40, 3)).astype(np.uint8)
+    mask = np.ones(frame.shape[:2], bool)
+    mask[:5] = False
+    darker = np.clip(frame * np.array([0.8, 0.85, 0.9]), 0, 255).astype(np.uint8)
+    matched, gains = exposure_matched(darker, frame, mask)
+    assert np.allclose(gains, 1 / np.array([0.8, 0.85, 0.9]), atol=0.01)
+    assert masked_psnr(matched, frame, mask) > masked_psnr(darker, frame, mask) + 10
+    assert (matched[~mask] == darker[~mask]).all()  # pixels outside the mask are left alone
+    # a wrong texture stays wrong: a gain cannot turn noise into the frame
+    other = rng.uniform(40, 200, frame.shape).astype(np.uint8)
+    assert masked_psnr(exposure_matched(other, frame, mask)[0], frame, mask) < 15

@@ -101,7 +101,7 @@ def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extr
     tq_path = out / "texture_quality.json"
     if tq_path.exists():
         tq = json.loads(tq_path.read_text())
-        metrics.update(tex_PSNR_dB=tq.get("psnr_db"), tex_SSIM=tq.get("ssim"),
+        metrics.update(tex_PSNR_dB=tq.get("psnr_db"), tex_PSNR_exp_dB=tq.get("psnr_exposure_db"), tex_SSIM=tq.get("ssim"),
                        tris_per_plane=tq.get("triangles_per_plane_median"), texturing_s=tq.get("texturing_s"))
     return Row(backend, scene.name, metrics, stages, peak, len(info.get("planes", [])), n_kf)
 
@@ -131,7 +131,7 @@ def median_table(rows: list[Row]) -> str:
     """Markdown table: per method, the median over scenes of every column."""
     methods = list(dict.fromkeys(r.method for r in rows))
     cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm", "large_one_polygon",
-            "tex_PSNR_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
+            "tex_PSNR_dB", "tex_PSNR_exp_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
     stage_cols = list(dict.fromkeys(k for r in rows for k in r.ms_per_keyframe))
     head = ["method", "scenes"] + cols + [f"ms/kf {s}" for s in stage_cols] + ["peak MB", "planes"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

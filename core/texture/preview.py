@@ -70,6 +70,21 @@ def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
 
 
+def exposure_matched(render: np.ndarray, frame: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The render with one gain per colour channel applied, the least-squares gains (3,) that best
+    match ``frame`` over the masked pixels: a frame's own exposure and white balance (a phone's
+    automatic exposure changes them from frame to frame), which no static texture can know."""
+    m = np.asarray(mask, bool)
+    out = render.copy()
+    if not m.any():
+        return out, np.ones(3)
+    a = render[m].astype(np.float64)
+    b = frame[m].astype(np.float64)
+    gains = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+    out[m] = np.clip(np.rint(a * gains), 0, 255).astype(np.uint8)
+    return out, gains
+
+
 def write_preview_png(meshes: list[PlaneMesh], sequence: FrameSequence, frame_index: int,
                       path: str | os.PathLike, side_by_side: bool = True) -> Path:
     """Render the textured meshes from frame ``frame_index``'s viewpoint and write a PNG (the
@@ -105,13 +120,17 @@ def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 def held_out_texture_quality(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_indices: list[int],
                              max_frames: int = 10) -> dict:
     """PSNR / SSIM of the textured planes rendered into frames that were NOT keyframes, against those
-    real frames, masked to the pixels the planes cover. Up to ``max_frames`` evenly spread frames."""
+    real frames, masked to the pixels the planes cover. Up to ``max_frames`` evenly spread frames.
+
+    ``psnr_db`` compares the render as it is; ``psnr_exposure_db`` first matches the render's
+    exposure to each frame with one gain per channel (:func:`exposure_matched`): the texture's
+    error without the frame-to-frame exposure changes (and a view-dependent light's overall level)."""
     keys = set(int(i) for i in keyframe_indices)
     held = [i for i in range(len(sequence)) if i not in keys]
     if not held or not meshes:
-        return {"frames": 0, "psnr_db": None, "ssim": None}
+        return {"frames": 0, "psnr_db": None, "psnr_exposure_db": None, "ssim": None}
     pick = [held[int(j)] for j in np.linspace(0, len(held) - 1, min(max_frames, len(held))).round()]
-    psnrs, ssims = [], []
+    psnrs, matched, ssims = [], [], []
     for i in dict.fromkeys(pick):
         frame = sequence.frame(i)
         h, w = frame.color.shape[:2]
@@ -119,7 +138,9 @@ def held_out_texture_quality(meshes: list[PlaneMesh], sequence: FrameSequence, k
         if mask.mean() < 0.01:
             continue
         psnrs.append(masked_psnr(render, frame.color, mask))
+        matched.append(masked_psnr(exposure_matched(render, frame.color, mask)[0], frame.color, mask))
         ssims.append(masked_ssim(render, frame.color, mask))
     if not psnrs:
-        return {"frames": 0, "psnr_db": None, "ssim": None}
-    return {"frames": len(psnrs), "psnr_db": float(np.median(psnrs)), "ssim": float(np.median(ssims))}
+        return {"frames": 0, "psnr_db": None, "psnr_exposure_db": None, "ssim": None}
+    return {"frames": len(psnrs), "psnr_db": float(np.median(psnrs)),
+            "psnr_exposure_db": float(np.median(matched)), "ssim": float(np.median(ssims))}
