@@ -54,6 +54,12 @@ class DetectConfig:
     max_curvature_per_m: float = 1.0
     #: reject a plane whose median angle between point normals and the plane normal exceeds this, degrees
     max_normal_spread_deg: float = 10.0
+    #: most rings of free points an accepted plane absorbs at the end (0: none); see absorb_normal_*
+    absorb_steps: int = 25
+    #: neighbours of the wider PCA normal that decides whether a free point may be absorbed
+    absorb_normal_neighbours: int = 40
+    #: radius of that neighbourhood, in voxels
+    absorb_normal_radius_voxels: float = 4.0
 
 
 @dataclass

@@ -279,3 +279,39 @@ def test_bad_shapes_raise_input_error():
     with pytest.raises(InputError):
         detect_fragment_planes(np.zeros((5, 3), np.float32), np.zeros((5, 3), np.float32),
                                np.ones(4, np.float32), VOXEL, cfg)
+
+
+def rough_far_wall(rng, noise_m: float = 0.02):
+    """A 3 m x 2.4 m wall (z = 0, normal +z) whose left third is sampled cleanly and whose right two
+    thirds look like a far surface in noisy depth: 2 cm position noise and input normals tilted by
+    20-45 degrees. Plus a clean floor at right angles along its lower edge."""
+    wall_clean = Face(0, np.zeros(3), np.eye(3)[0], np.eye(3)[1], 1.0, 2.4, np.eye(3)[2])
+    wall_rough = Face(0, np.array([1.0, 0.0, 0.0]), np.eye(3)[0], np.eye(3)[1], 2.0, 2.4, np.eye(3)[2])
+    floor = Face(1, np.array([0.0, 0.0, 0.02]), np.eye(3)[0], np.eye(3)[2], 3.0, 1.5, np.eye(3)[1])
+    parts = [sample_face(wall_clean, rng), sample_face(wall_rough, rng, noise_m=noise_m, normal_deg=(20.0, 45.0)),
+             sample_face(floor, rng)]
+    gt = np.concatenate([np.full(len(parts[0][0]), 0), np.full(len(parts[1][0]), 0), np.full(len(parts[2][0]), 1)])
+    rough = np.concatenate([np.zeros(len(parts[0][0]), bool), np.ones(len(parts[1][0]), bool),
+                            np.zeros(len(parts[2][0]), bool)])
+    cloud = Cloud(np.concatenate([p for p, _ in parts]).astype(np.float32),
+                  np.concatenate([n for _, n in parts]).astype(np.float32),
+                  np.ones(len(gt), np.float32), gt.astype(np.int64), [wall_clean, floor])
+    return cloud, rough
+
+
+def test_rough_far_surface_is_absorbed_by_the_plane_next_to_it():
+    """Noisy far depth makes a wall rough at the voxel scale: its fine normals fail the normal test,
+    so region growing stops at the clean part. The absorption step lets the accepted wall take the
+    rough part by the normal of a wider neighbourhood, without taking floor points or moving the plane."""
+    cloud, rough = rough_far_wall(np.random.default_rng(3))
+    kept = []
+    for steps in (0, DetectConfig().absorb_steps):
+        planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig(absorb_steps=steps))
+        majority, purity, by_face, coverage, covered = score(cloud, planes)
+        assert len(by_face[0]) >= 1 and len(by_face[1]) == 1
+        wall = planes[by_face[0][0]]
+        assert angle_deg(wall.normal, np.eye(3)[2]) < 3.0 and abs(wall.offset) < 0.01
+        assert min(purity) > 0.97
+        kept.append(covered[rough].mean())
+    assert kept[0] < 0.6, kept       # without absorption most of the rough part is lost ...
+    assert kept[1] > 0.9, kept       # ... with it, nearly all of it joins the wall

@@ -103,3 +103,28 @@ def pca_normals(points: np.ndarray, nbr_idx: np.ndarray, orient_by: np.ndarray,
     normals[few & has_ref] = orient_by[few & has_ref]
     variation[few] = 1.0
     return normals, np.clip(variation, 0.0, 1.0)
+
+
+def pca_normals_at(points: np.ndarray, query: np.ndarray, k: int, radius_m: float,
+                   orient_by: np.ndarray) -> np.ndarray:
+    """PCA normals (Q, 3) of the points ``query`` (indices into points (N, 3)) over their k nearest
+    neighbours within ``radius_m`` (the point itself included), flipped to agree with ``orient_by``
+    (Q, 3); rows with fewer than 4 neighbours get ``orient_by``."""
+    if len(query) == 0:
+        return np.zeros((0, 3))
+    tree = cKDTree(points)
+    dist, idx = tree.query(points[query], k=min(k + 1, len(points)), distance_upper_bound=radius_m, workers=-1)
+    idx = np.asarray(idx, np.int64).reshape(len(query), -1)
+    valid = idx < len(points)
+    nb = points[np.where(valid, idx, query[:, None])]                  # (Q, k + 1, 3)
+    w = valid.astype(np.float64)
+    cnt = w.sum(1)
+    mean = np.einsum("qk,qkc->qc", w, nb) / cnt[:, None]
+    cen = nb - mean[:, None, :]
+    cov = np.einsum("qk,qki,qkj->qij", w, cen, cen) / cnt[:, None, None]
+    normals = np.linalg.eigh(cov)[1][:, :, 0]
+    sign = np.sign(np.einsum("qc,qc->q", normals, orient_by))
+    normals = normals * np.where(sign == 0, 1.0, sign)[:, None]
+    few = cnt < 5
+    normals[few] = orient_by[few]
+    return normals

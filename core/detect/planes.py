@@ -14,7 +14,10 @@ Input: the surface points of one fragment volume (world metres, about one per su
    tests); splitting of disconnected parts; new seeds among free points;
 4. filters: size (voxels, area), RMS residual, normal spread and curvature (how fast the point
    normals turn across the region: curved clutter such as spheres and cylinders is rejected, also
-   when it was cut into narrow near-planar strips).
+   when it was cut into narrow near-planar strips);
+5. absorption: free points next to an accepted plane join it when they lie near it and the PCA
+   normal of a wider neighbourhood agrees: far surfaces seen with noisy depth are rough at the
+   voxel scale (their fine normals scatter by 20-40 degrees) but still flat at 15 cm.
 
 Every point belongs to at most one plane; separated coplanar surfaces stay separate planes because
 labels only travel between adjacent voxels.
@@ -28,9 +31,9 @@ import numpy as np
 
 from ..config import DetectConfig
 from ..errors import InputError
-from .normals import knn_neighbourhoods, pca_normals, voxel_downsample
+from .normals import knn_neighbourhoods, pca_normals, pca_normals_at, voxel_downsample
 from .refit import fit_label_planes_robust, planarity
-from .region_growing import (adjacency_pairs, compact, components, merge_coplanar, propagate,
+from .region_growing import (absorb, adjacency_pairs, compact, components, merge_coplanar, propagate,
                              split_disconnected, split_nonplanar, strict_edges)
 
 
@@ -135,39 +138,55 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
     fit = refit(labels)
     labels = merge_coplanar(labels, pi, pj, x, fit, cos_merge, config.merge_distance_m, min_contact=2)
     fit = refit(labels)
-    return _collect(labels, fit, x, pca_n, flat, origin, vc, p_world, config, vs)
+    accepted = _accepted(labels, fit, x, pca_n, flat, config, vs)
+    if config.absorb_steps > 0 and accepted.any():
+        # 5. absorption: rough surface (far, noisy depth) next to an accepted plane, whose fine normals
+        # scatter too much to grow into, joins it by its wider-neighbourhood normal
+        free = np.flatnonzero(labels < 0)
+        coarse = in_n.copy()
+        coarse[free] = pca_normals_at(x, free, config.absorb_normal_neighbours,
+                                      config.absorb_normal_radius_voxels * vs, in_n[free])
+        labels = absorb(labels, accepted, nbr_idx, nbr_ok, x, coarse, labels < 0, fit, dist_thr, cos_normal,
+                        config.absorb_steps)
+    return _collect(labels, accepted, fit, origin, vc, p_world, config)
 
 
-def _collect(labels, fit, x, pca_n, flat, origin, vc, p_world, config: DetectConfig, vs: float) -> list[FragmentPlane]:
-    """Filter the regions and turn them into FragmentPlanes (world frame, original input points)."""
-    point_label = labels[vc.inverse]
-    order = np.argsort(point_label, kind="stable")
-    sorted_lab = point_label[order]
-    starts = np.searchsorted(sorted_lab, np.arange(int(labels.max()) + 2))
+def _accepted(labels, fit, x, pca_n, flat, config: DetectConfig, vs: float) -> np.ndarray:
+    """(L,) bool: the regions that pass the filters (size, area, RMS, curvature, normal spread)."""
+    n_lab = int(labels.max()) + 1 if (labels >= 0).any() else 0
+    ok = np.zeros(n_lab, bool)
     vox_order = np.argsort(labels, kind="stable")
-    vox_sorted = labels[vox_order]
-    vox_starts = np.searchsorted(vox_sorted, np.arange(int(labels.max()) + 2))
+    vox_starts = np.searchsorted(labels[vox_order], np.arange(n_lab + 1))
     cos_spread = np.cos(np.radians(config.max_normal_spread_deg))
-    out: list[FragmentPlane] = []
-    for lab in range(int(labels.max()) + 1):
+    for lab in range(n_lab):
         members = vox_order[vox_starts[lab]:vox_starts[lab + 1]]
         if len(members) < config.min_voxels:
             continue
         n = fit.normals[lab]
+        stats = planarity(x[members], pca_n[members], flat[members], n, float(fit.offsets[lab]), vs)
+        ok[lab] = (stats.area_m2 >= config.min_area_m2 and stats.rms_m <= config.max_rms_m
+                   and stats.curvature_per_m <= config.max_curvature_per_m
+                   and np.median(np.abs(pca_n[members] @ n)) >= cos_spread)
+    return ok
+
+
+def _collect(labels, accepted, fit, origin, vc, p_world, config: DetectConfig) -> list[FragmentPlane]:
+    """The accepted regions as FragmentPlanes (world frame, original input points)."""
+    point_label = labels[vc.inverse]
+    order = np.argsort(point_label, kind="stable")
+    sorted_lab = point_label[order]
+    starts = np.searchsorted(sorted_lab, np.arange(len(accepted) + 1))
+    support = np.bincount(labels[labels >= 0], minlength=len(accepted))
+    out: list[FragmentPlane] = []
+    for lab in np.flatnonzero(accepted):
+        n = fit.normals[lab]
         d = float(fit.offsets[lab])
-        stats = planarity(x[members], pca_n[members], flat[members], n, d, vs)
-        if stats.area_m2 < config.min_area_m2 or stats.rms_m > config.max_rms_m:
-            continue
-        if stats.curvature_per_m > config.max_curvature_per_m:
-            continue
-        if np.median(np.abs(pca_n[members] @ n)) < cos_spread:
-            continue
         pts_idx = order[starts[lab]:starts[lab + 1]]
         pts = p_world[pts_idx]
         # the input points of the plane's voxels that are inliers of the plane
         res = (pts - origin) @ n + d
         pts = pts[np.abs(res) < config.distance_threshold_m]
         out.append(FragmentPlane(normal=n.astype(np.float64).copy(), offset=d - float(n @ origin),
-                                 points=pts.astype(np.float32), support=int(len(members))))
+                                 points=pts.astype(np.float32), support=int(support[lab])))
     out.sort(key=lambda fp: -fp.support)
     return out

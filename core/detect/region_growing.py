@@ -103,6 +103,41 @@ def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, point
     return new
 
 
+def absorb(labels: np.ndarray, accepted: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray,
+           points: np.ndarray, normals: np.ndarray, free: np.ndarray, fit: LabelPlanes, distance_m: float,
+           cos_normal: float, max_steps: int) -> np.ndarray:
+    """Grow the accepted labels into the ``free`` points, one ring of adjacent points per step, until
+    nothing changes or ``max_steps``: a free point joins the nearest plane among its neighbours'
+    accepted labels that it lies within ``distance_m`` of, with ``normals`` (N, 3) within the angle.
+    Only free points change; the planes are not refitted (the rough points do not move them)."""
+    labels = labels.copy()
+    free = free.copy()
+    for _ in range(max(0, max_steps)):
+        rows = np.flatnonzero(free)
+        if len(rows) == 0:
+            break
+        nb = np.where(nbr_ok[rows], labels[np.where(nbr_ok[rows], nbr_idx[rows], 0)], -1)
+        nb = np.where(nb >= 0, nb, -1)
+        nb = np.where((nb >= 0) & accepted[np.maximum(nb, 0)], nb, -1)
+        has = (nb >= 0).any(1)
+        rows, nb = rows[has], nb[has]
+        if len(rows) == 0:
+            break
+        safe = np.maximum(nb, 0)
+        pn = fit.normals[safe]                                              # (F, K, 3)
+        p, n = points[rows], normals[rows]
+        dist = np.abs(np.einsum("fkc,fc->fk", pn, p) + fit.offsets[safe])
+        ok = (nb >= 0) & (dist < distance_m) & (np.einsum("fkc,fc->fk", pn, n) > cos_normal)
+        score = np.where(ok, dist, np.inf)
+        best = np.argmin(score, axis=1)
+        take = np.isfinite(score[np.arange(len(rows)), best])
+        if not take.any():
+            break
+        labels[rows[take]] = nb[np.arange(len(rows)), best][take]
+        free[rows[take]] = False
+    return labels
+
+
 def _fits(cand: np.ndarray, idx: np.ndarray, points, pca_normals, input_normals, flat, fit: LabelPlanes,
           plane_ok, distance_m: float, cos_normal: float) -> tuple[np.ndarray, np.ndarray]:
     """Distance of points ``idx`` to the candidate planes ``cand`` (F, C) and whether each candidate passes."""
