@@ -151,6 +151,8 @@ class FakeEngine:
         self.fragments = fragments
         self.gate = gate
         self.threads: set[str] = set()
+        #: the plane ids passed as context to each live (per-fragment) meshing
+        self.contexts: list[list[int]] = []
         self.open_sequence = open_sequence
         engine = self
 
@@ -213,9 +215,11 @@ class FakeEngine:
             if self.gate is not None:
                 self.gate.wait(timeout=10)
 
-    def build_plane_meshes(self, planes, mesh_config, camera_centres_m=None):
+    def build_plane_meshes(self, planes, mesh_config, camera_centres_m=None, context=None):
         if camera_centres_m is not None:
             self.camera_centres = camera_centres_m  # the final meshes get the keyframe cameras
+        if context is not None:
+            self.contexts.append(sorted(int(p.id) for p in context))
         PlaneMesh = self.core("planes").PlaneMesh
         self.threads.add(threading.current_thread().name)
         out = []

@@ -111,6 +111,10 @@ def test_modal_run_builds_planes_on_the_main_thread(ext, rec, scene, room, monke
     assert not wm.planarrecon_run.running and wm.planarrecon_run.progress == pytest.approx(1.0)
     assert any("INFO" in kinds and "Reconstructed 6 planes" in msg for kinds, msg in op.reports)
     assert not op._job.thread.is_alive()
+    # each live (per-fragment) meshing was given the whole map so far as context, so the planes that
+    # did not change still hide parts of the ones that did; the last map is the room's planes
+    assert len(engine.contexts) == engine.fragments
+    assert engine.contexts[-1] == sorted(q.plane_id for q in room[1])
 
 
 def test_escape_cancels_and_keeps_what_was_built(ext, rec, scene, room, monkeypatch):

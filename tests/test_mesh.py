@@ -370,3 +370,18 @@ def test_hidden_filling_takes_the_front_from_the_cameras():
     assert with_cams.area == pytest.approx(4.0 * 3.0, rel=0.03)
     (no_cams,) = [m for m in build_plane_meshes(planes, MeshConfig()) if m.plane_id == 1]
     assert no_cams.area == pytest.approx(4.0 * 3.0 - 2.0 * 1.5, rel=0.04)
+
+
+def test_context_planes_hide_without_being_meshed():
+    """A live update meshes only the planes that changed; the unchanged bed still hides the floor
+    under it when passed as context, and gets no mesh of its own."""
+    up = floor_quad(4.0, 3.0)
+    floor_pts = quad_points(up, holes=[(1.0, 3.0, 0.5, 2.0)])
+    bed = Quad(2, up.origin + np.array([1.0, 0.5, 0.5]), up.u_axis, up.v_axis, 2.0, 1.5, np.zeros((8, 8, 3), np.uint8))
+    floor = Plane(1, up.normal, up.offset, floor_pts, float(len(floor_pts)))
+    bed_plane = planes_from_quads([bed])[0]
+    (alone,) = build_plane_meshes([floor], MeshConfig())
+    (with_context,) = build_plane_meshes([floor], MeshConfig(), context=[floor, bed_plane])
+    assert with_context.plane_id == 1
+    assert alone.area == pytest.approx(4.0 * 3.0 - 2.0 * 1.5, rel=0.04)
+    assert with_context.area == pytest.approx(4.0 * 3.0, rel=0.03)

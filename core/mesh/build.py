@@ -141,13 +141,18 @@ def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndar
 
 
 def build_plane_meshes(planes: list[Plane], config: MeshConfig,
-                       camera_centres_m: np.ndarray | None = None) -> list[PlaneMesh]:
+                       camera_centres_m: np.ndarray | None = None,
+                       context: list[Plane] | None = None) -> list[PlaneMesh]:
     """One low-poly, triangulated, UV-mapped mesh per plane (planes with fewer than 3 support
     points are skipped). Vertices in world metres; faces counter-clockwise seen from the normal.
     ``camera_centres_m`` (K, 3): the keyframe cameras, which tell each plane's front side for the
-    filling of hidden parts (``config.fill_hidden_m``)."""
+    filling of hidden parts (``config.fill_hidden_m``). ``context``: the other planes of the map
+    when only some of them are meshed (a live update): they hide and show through like meshed
+    planes, but get no mesh (snapping is among the meshed planes only)."""
     polys = []
-    all_points, owner = _all_support_points(planes)
+    meshed_ids = {int(p.id) for p in planes}
+    others = [p for p in (context or []) if int(p.id) not in meshed_ids]
+    all_points, owner = _all_support_points(list(planes) + others)
     for plane in planes:
         pts = np.asarray(plane.points, float).reshape(-1, 3)
         if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
