@@ -60,6 +60,14 @@ class DetectConfig:
     absorb_normal_neighbours: int = 40
     #: radius of that neighbourhood, in voxels
     absorb_normal_radius_voxels: float = 4.0
+    #: the point normals given (TSDF gradients) enter the tests; False: only PCA normals
+    trust_input_normals: bool = True
+    #: a second detection over the points no plane took, with PCA normals of the wider neighbourhood
+    coarse_pass: bool = True
+    #: that pass's seed variation, seed tangent distance (metres) and RMS limit (metres)
+    coarse_seed_max_variation: float = 0.1
+    coarse_seed_distance_m: float = 0.04
+    coarse_max_rms_m: float = 0.03
 
 
 @dataclass

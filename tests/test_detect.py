@@ -306,7 +306,8 @@ def test_rough_far_surface_is_absorbed_by_the_plane_next_to_it():
     cloud, rough = rough_far_wall(np.random.default_rng(3))
     kept = []
     for steps in (0, DetectConfig().absorb_steps):
-        planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig(absorb_steps=steps))
+        config = DetectConfig(absorb_steps=steps, coarse_pass=False)
+        planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, config)
         majority, purity, by_face, coverage, covered = score(cloud, planes)
         assert len(by_face[0]) >= 1 and len(by_face[1]) == 1
         wall = planes[by_face[0][0]]
@@ -315,3 +316,35 @@ def test_rough_far_surface_is_absorbed_by_the_plane_next_to_it():
         kept.append(covered[rough].mean())
     assert kept[0] < 0.6, kept       # without absorption most of the rough part is lost ...
     assert kept[1] > 0.9, kept       # ... with it, nearly all of it joins the wall
+
+
+
+def rough_face_cloud(face: Face, rng, noise_m: float = 0.02) -> Cloud:
+    p, n = sample_face(face, rng, noise_m=noise_m, normal_deg=(20.0, 45.0))
+    return Cloud(p.astype(np.float32), n.astype(np.float32), np.ones(len(p), np.float32),
+                 np.full(len(p), face.gid, np.int64), [face])
+
+
+def test_coarse_pass_finds_a_plane_seen_only_in_noisy_depth():
+    """A window pane 1.2 m x 1 m seen only far away (2.5 cm noise, normals 20-45 deg off), with no clean
+    plane next to it: the voxel-scale pass finds no seed; the coarse pass finds the plane."""
+    pane = Face(0, np.zeros(3), np.eye(3)[0], np.eye(3)[2], 1.2, 1.0, -np.eye(3)[1])
+    cloud = rough_face_cloud(pane, np.random.default_rng(5), noise_m=0.025)
+    fine_only = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig(coarse_pass=False))
+    assert score(cloud, fine_only)[4].mean() < 0.3
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, purity, by_face, coverage, covered = score(cloud, planes)
+    assert len(by_face[0]) == 1 and coverage[0] > 0.85
+    pl = planes[by_face[0][0]]
+    assert angle_deg(pl.normal, pane.normal) < 3.0 and abs(pl.offset - pane.offset) < 0.01
+
+
+def test_coarse_pass_rejects_noisy_curved_clutter():
+    """The sphere and the column of the room at 2 cm noise: rough at the voxel scale, but their wide
+    normals still turn across them, so the coarse pass must not make planes of them."""
+    cloud = room_cloud(seed=2, size=(3.0, 2.5, 2.4), tables=False, noise_m=0.02, normal_deg=(20.0, 45.0))
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, _, by_face, _, covered = score(cloud, planes)
+    assert all(g >= 0 for g in majority), majority
+    assert covered[cloud.gt == -2].mean() < 0.1 and covered[cloud.gt == -1].mean() < 0.1
+    assert all(len(by_face[f.gid]) >= 1 for f in cloud.faces)

@@ -17,7 +17,10 @@ Input: the surface points of one fragment volume (world metres, about one per su
    when it was cut into narrow near-planar strips);
 5. absorption: free points next to an accepted plane join it when they lie near it and the PCA
    normal of a wider neighbourhood agrees: far surfaces seen with noisy depth are rough at the
-   voxel scale (their fine normals scatter by 20-40 degrees) but still flat at 15 cm.
+   voxel scale (their fine normals scatter by 20-40 degrees) but still flat at 15 cm;
+6. a coarse pass: steps 1-4 again over the points no plane took, with only the PCA normals of that
+   wider neighbourhood (looser seed variation and RMS limits), for such surfaces with no clean
+   plane next to them (a window pane behind its reveals).
 
 Every point belongs to at most one plane; separated coplanar surfaces stay separate planes because
 labels only travel between adjacent voxels.
@@ -25,7 +28,7 @@ labels only travel between adjacent voxels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -90,7 +93,8 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
     vs = float(voxel_size_m)
     nbr_idx, nbr_dist = knn_neighbourhoods(x, config.normal_neighbours, config.normal_radius_voxels * vs)
     pca_n, variation = pca_normals(x, nbr_idx, vc.normals)
-    in_n = np.where((np.linalg.norm(vc.normals, axis=1) > 0.5)[:, None], vc.normals, pca_n)
+    has_n = np.linalg.norm(vc.normals, axis=1) > 0.5
+    in_n = np.where(has_n[:, None], vc.normals, pca_n) if config.trust_input_normals else pca_n
     r_adj = config.adjacency_radius_voxels * vs
     nbr_ok = (nbr_idx >= 0) & (nbr_dist <= r_adj)
     pi, pj = adjacency_pairs(nbr_idx, nbr_dist, r_adj)
@@ -148,7 +152,23 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
                                       config.absorb_normal_radius_voxels * vs, in_n[free])
         labels = absorb(labels, accepted, nbr_idx, nbr_ok, x, coarse, labels < 0, fit, dist_thr, cos_normal,
                         config.absorb_steps)
-    return _collect(labels, accepted, fit, origin, vc, p_world, config)
+    planes = _collect(labels, accepted, fit, origin, vc, p_world, config)
+    if config.coarse_pass and config.trust_input_normals:
+        # 6. a second pass at a coarser scale over the points no plane took: far surfaces seen only
+        # with noisy depth (a window pane behind its reveal) have no flat seed at the voxel scale
+        taken = np.zeros(len(points), bool)
+        taken[idx_in[np.flatnonzero(accepted[np.maximum(labels[vc.inverse], 0)] & (labels[vc.inverse] >= 0))]] = True
+        rest = finite & ~taken
+        if rest.sum() >= config.min_voxels:
+            coarse_cfg = replace(config, coarse_pass=False, trust_input_normals=False,
+                                 normal_neighbours=config.absorb_normal_neighbours,
+                                 normal_radius_voxels=config.absorb_normal_radius_voxels,
+                                 seed_max_variation=config.coarse_seed_max_variation,
+                                 seed_distance_m=config.coarse_seed_distance_m,
+                                 max_rms_m=config.coarse_max_rms_m, absorb_steps=0)
+            more = detect_fragment_planes(points[rest], normals[rest], weights[rest], voxel_size_m, coarse_cfg)
+            planes = sorted(planes + more, key=lambda fp: -fp.support)
+    return planes
 
 
 def _accepted(labels, fit, x, pca_n, flat, config: DetectConfig, vs: float) -> np.ndarray:
