@@ -348,3 +348,14 @@ def test_coarse_pass_rejects_noisy_curved_clutter():
     assert all(g >= 0 for g in majority), majority
     assert covered[cloud.gt == -2].mean() < 0.1 and covered[cloud.gt == -1].mean() < 0.1
     assert all(len(by_face[f.gid]) >= 1 for f in cloud.faces)
+
+
+def test_coarse_pass_runs_when_the_first_pass_finds_no_region_at_all():
+    """A fragment that saw nothing but one far, rough pane (3 cm noise): the voxel-scale pass has no
+    seed anywhere, and the coarse pass must still run."""
+    pane = Face(0, np.zeros(3), np.eye(3)[0], np.eye(3)[2], 1.2, 1.0, -np.eye(3)[1])
+    cloud = rough_face_cloud(pane, np.random.default_rng(5), noise_m=0.03)
+    assert detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig(coarse_pass=False)) == []
+    planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
+    majority, purity, by_face, coverage, covered = score(cloud, planes)
+    assert len(by_face[0]) == 1 and coverage[0] > 0.8

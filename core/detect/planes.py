@@ -137,27 +137,31 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
             n_lab = int(labels.max()) + 1 if (labels >= 0).any() else 0
             labels = np.where(fresh >= 0, fresh + n_lab, labels)
         labels = compact(labels)
-    if not (labels >= 0).any():
-        return []
-    fit = refit(labels)
-    labels = merge_coplanar(labels, pi, pj, x, fit, cos_merge, config.merge_distance_m, min_contact=2)
-    fit = refit(labels)
-    accepted = _accepted(labels, fit, x, pca_n, flat, config, vs)
-    if config.absorb_steps > 0 and accepted.any():
-        # 5. absorption: rough surface (far, noisy depth) next to an accepted plane, whose fine normals
-        # scatter too much to grow into, joins it by its wider-neighbourhood normal
-        free = np.flatnonzero(labels < 0)
-        coarse = in_n.copy()
-        coarse[free] = pca_normals_at(x, free, config.absorb_normal_neighbours,
-                                      config.absorb_normal_radius_voxels * vs, in_n[free])
-        labels = absorb(labels, accepted, nbr_idx, nbr_ok, x, coarse, labels < 0, fit, dist_thr, cos_normal,
-                        config.absorb_steps)
-    planes = _collect(labels, accepted, fit, origin, vc, p_world, config)
+    planes: list[FragmentPlane] = []
+    accepted = np.zeros(0, bool)
+    if (labels >= 0).any():
+        fit = refit(labels)
+        labels = merge_coplanar(labels, pi, pj, x, fit, cos_merge, config.merge_distance_m, min_contact=2)
+        fit = refit(labels)
+        accepted = _accepted(labels, fit, x, pca_n, flat, config, vs)
+        if config.absorb_steps > 0 and accepted.any():
+            # 5. absorption: rough surface (far, noisy depth) next to an accepted plane, whose fine normals
+            # scatter too much to grow into, joins it by its wider-neighbourhood normal
+            free = np.flatnonzero(labels < 0)
+            coarse = in_n.copy()
+            coarse[free] = pca_normals_at(x, free, config.absorb_normal_neighbours,
+                                          config.absorb_normal_radius_voxels * vs, in_n[free])
+            labels = absorb(labels, accepted, nbr_idx, nbr_ok, x, coarse, labels < 0, fit, dist_thr, cos_normal,
+                            config.absorb_steps)
+        planes = _collect(labels, accepted, fit, origin, vc, p_world, config)
     if config.coarse_pass and config.trust_input_normals:
         # 6. a second pass at a coarser scale over the points no plane took: far surfaces seen only
         # with noisy depth (a window pane behind its reveal) have no flat seed at the voxel scale
+        # (also when the first pass found nothing: a fragment that saw only far, rough surfaces)
         taken = np.zeros(len(points), bool)
-        taken[idx_in[np.flatnonzero(accepted[np.maximum(labels[vc.inverse], 0)] & (labels[vc.inverse] >= 0))]] = True
+        point_label = labels[vc.inverse]
+        if len(accepted):
+            taken[idx_in] = (point_label >= 0) & accepted[np.maximum(point_label, 0)]
         rest = finite & ~taken
         if rest.sum() >= config.min_voxels:
             coarse_cfg = replace(config, coarse_pass=False, trust_input_normals=False,
