@@ -74,6 +74,23 @@ def knn_neighbourhoods(points: np.ndarray, k: int, radius_m: float) -> tuple[np.
     return idx, dist
 
 
+def _weighted_pca(nb: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (Q, 3) ascending, eigenvectors (Q, 3, 3) and weight sums (Q,) of the weighted
+    covariances of the point sets nb (Q, K, 3) with weights w (Q, K)."""
+    cnt = w.sum(1)
+    mean = np.einsum("nk,nkc->nc", w, nb) / cnt[:, None]
+    cen = nb - mean[:, None, :]
+    cov = np.einsum("nk,nki,nkj->nij", w, cen, cen) / cnt[:, None, None]
+    evals, evecs = np.linalg.eigh(cov)
+    return evals, evecs, cnt
+
+
+def _oriented(normals: np.ndarray, orient_by: np.ndarray) -> np.ndarray:
+    """normals (N, 3) flipped to agree with orient_by (N, 3), kept where that is zero or orthogonal."""
+    sign = np.sign(np.einsum("nc,nc->n", normals, orient_by))
+    return normals * np.where(sign == 0, 1.0, sign)[:, None]
+
+
 def pca_normals(points: np.ndarray, nbr_idx: np.ndarray, orient_by: np.ndarray,
                 min_neighbours: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Normals of the local covariance of each point and its neighbours.
@@ -88,16 +105,10 @@ def pca_normals(points: np.ndarray, nbr_idx: np.ndarray, orient_by: np.ndarray,
     nb = points[np.where(valid, nbr_idx, rows)]                    # (N, k, 3)
     nb = np.concatenate([points[:, None, :], nb], axis=1)           # the point itself counts too
     w = np.concatenate([np.ones((n, 1)), valid.astype(np.float64)], axis=1)
-    cnt = w.sum(1)
-    mean = np.einsum("nk,nkc->nc", w, nb) / cnt[:, None]
-    cen = nb - mean[:, None, :]
-    cov = np.einsum("nk,nki,nkj->nij", w, cen, cen) / cnt[:, None, None]
-    evals, evecs = np.linalg.eigh(cov)
-    normals = evecs[:, :, 0]
+    evals, evecs, cnt = _weighted_pca(nb, w)
+    normals = _oriented(evecs[:, :, 0], orient_by)
     total = evals.sum(1)
     variation = np.divide(evals[:, 0], total, out=np.ones(n), where=total > 1e-18)
-    sign = np.sign(np.einsum("nc,nc->n", normals, orient_by))
-    normals = normals * np.where(sign == 0, 1.0, sign)[:, None]
     few = cnt < min_neighbours + 1
     has_ref = np.linalg.norm(orient_by, axis=1) > 0.5
     normals[few & has_ref] = orient_by[few & has_ref]
@@ -117,14 +128,8 @@ def pca_normals_at(points: np.ndarray, query: np.ndarray, k: int, radius_m: floa
     idx = np.asarray(idx, np.int64).reshape(len(query), -1)
     valid = idx < len(points)
     nb = points[np.where(valid, idx, query[:, None])]                  # (Q, k + 1, 3)
-    w = valid.astype(np.float64)
-    cnt = w.sum(1)
-    mean = np.einsum("qk,qkc->qc", w, nb) / cnt[:, None]
-    cen = nb - mean[:, None, :]
-    cov = np.einsum("qk,qki,qkj->qij", w, cen, cen) / cnt[:, None, None]
-    normals = np.linalg.eigh(cov)[1][:, :, 0]
-    sign = np.sign(np.einsum("qc,qc->q", normals, orient_by))
-    normals = normals * np.where(sign == 0, 1.0, sign)[:, None]
+    evals, evecs, cnt = _weighted_pca(nb, valid.astype(np.float64))
+    normals = _oriented(evecs[:, :, 0], orient_by)
     few = cnt < 5
     normals[few] = orient_by[few]
     return normals

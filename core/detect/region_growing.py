@@ -117,7 +117,6 @@ def absorb(labels: np.ndarray, accepted: np.ndarray, nbr_idx: np.ndarray, nbr_ok
         if len(rows) == 0:
             break
         nb = np.where(nbr_ok[rows], labels[np.where(nbr_ok[rows], nbr_idx[rows], 0)], -1)
-        nb = np.where(nb >= 0, nb, -1)
         nb = np.where((nb >= 0) & accepted[np.maximum(nb, 0)], nb, -1)
         has = (nb >= 0).any(1)
         rows, nb = rows[has], nb[has]
