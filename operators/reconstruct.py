@@ -80,15 +80,6 @@ class Done:
     """Always the last message."""
 
 
-def _centres(sequence, keyframe_indices) -> Any:
-    """(K, 3) world metres: the centres of the keyframe cameras (None without poses or keyframes)."""
-    import numpy as np
-
-    keys = list(keyframe_indices)
-    poses = getattr(sequence, "poses", None)
-    return np.asarray(poses, float)[keys, :3, 3] if keys and poses is not None else None
-
-
 def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled: Callable[[], bool],
             bake: bool = True, live_meshes: bool = True) -> None:
     """Run the engine on the sequence at ``path`` and describe what happens as messages.
@@ -98,6 +89,7 @@ def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled
     meshed and textured, and the textures are encoded as PNG for cheap packing.
     """
     from ..core.errors import CancelledError, PlanarReconError
+    from ..core.io.frames import keyframe_centres
 
     try:
         sequence = engine.open_sequence(path)
@@ -115,10 +107,10 @@ def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled
                 changed = [live[i] for i in changed_ids]
                 meshes = None
                 if live_meshes:
-                    # the unchanged planes still hide parts of the changed ones (context)
-                    meshes = list(engine.build_plane_meshes(changed, config.mesh, camera_centres_m=_centres(
-                        sequence, getattr(reconstructor, "keyframe_indices", [])), context=list(live.values()))
-                    ) if changed else []
+                    # only the changed planes are meshed; the unchanged ones still hide parts of them (context)
+                    centres = keyframe_centres(sequence, getattr(reconstructor, "keyframe_indices", []))
+                    meshes = list(engine.build_plane_meshes(changed, config.mesh, camera_centres_m=centres,
+                                                            context=list(live.values()))) if changed else []
                 emit(FragmentBuilt(fragment_index=int(update.fragment_index), frames_done=int(update.frames_done),
                                    frames_total=int(update.frames_total), planes=changed, meshes=meshes,
                                    removed=removed, map_size=len(live),
@@ -134,7 +126,7 @@ def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled
         result = reconstructor.result
         planes = list(result.planes)
         meshes = list(engine.build_plane_meshes(planes, config.mesh,
-                                                camera_centres_m=_centres(sequence, result.keyframe_indices)))
+                                                camera_centres_m=keyframe_centres(sequence, result.keyframe_indices)))
         if bake and meshes:
             baked = engine.bake_textures(meshes, sequence, list(result.keyframe_indices), config.mesh)
             if baked is not None:

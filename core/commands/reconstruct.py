@@ -156,15 +156,6 @@ def write_textured_outputs(meshes, sequence, result, out_dir, report: bool = Fal
     return written
 
 
-def keyframe_centres(sequence, keyframe_indices) -> "np.ndarray | None":
-    """(K, 3) world metres: the centres of the keyframe cameras (None without keyframes)."""
-    import numpy as np
-
-    if not len(keyframe_indices):
-        return None
-    return np.asarray(sequence.poses, float)[list(keyframe_indices), :3, 3]
-
-
 def reader_options(args: argparse.Namespace) -> dict:
     """Keyword arguments for the sequence's reader from the command line. Scale options are
     passed only to readers of captures without metric scale (the others are metric); given to
@@ -195,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..io.export import build_meshes, write_bytes_atomic, write_outputs
+    from ..io.frames import keyframe_centres
     from ..io.open import open_sequence
     from .. import pipeline as pipeline_module
     from ..pipeline import Reconstructor

@@ -67,3 +67,12 @@ class FrameSequence(Protocol):
         ...
 
     def __iter__(self) -> Iterator[Frame]: ...
+
+
+def keyframe_centres(sequence, keyframe_indices) -> np.ndarray | None:
+    """(K, 3) world metres: the centres of the keyframe cameras (None without keyframes or poses)."""
+    keys = [int(i) for i in keyframe_indices]
+    poses = getattr(sequence, "poses", None)
+    if not keys or poses is None:
+        return None
+    return np.asarray(poses, float)[keys, :3, 3]
