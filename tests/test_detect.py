@@ -359,3 +359,35 @@ def test_coarse_pass_runs_when_the_first_pass_finds_no_region_at_all():
     planes = detect_fragment_planes(cloud.points, cloud.normals, cloud.weights, VOXEL, DetectConfig())
     majority, purity, by_face, coverage, covered = score(cloud, planes)
     assert len(by_face[0]) == 1 and coverage[0] > 0.8
+
+
+def test_incremental_growth_equals_full_propagation_steps():
+    """grow re-evaluates only the points whose own or neighbours' labels changed: the same labels as
+    running propagate over every point at every step."""
+    from planarrecon_blender.core.detect.normals import knn_neighbourhoods, pca_normals
+    from planarrecon_blender.core.detect.refit import fit_label_planes
+    from planarrecon_blender.core.detect.region_growing import grow, propagate
+
+    rng = np.random.default_rng(5)
+    # two walls meeting at a corner plus a box, 2 cm voxels, 5 mm noise
+    u, v = np.meshgrid(np.arange(0, 1.2, 0.02), np.arange(0, 1.0, 0.02))
+    a = np.stack([u.ravel(), np.zeros(u.size), v.ravel()], 1)
+    b = np.stack([np.zeros(u.size), u.ravel(), v.ravel()], 1)
+    c = rng.uniform([0.3, 0.3, 0.0], [0.6, 0.6, 0.3], (800, 3))
+    x = np.concatenate([a, b, c]) + rng.normal(0, 0.005, (2 * u.size + 800, 3))
+    nbr_idx, nbr_dist = knn_neighbourhoods(x, 12, 0.06)
+    normals, variation = pca_normals(x, nbr_idx, np.zeros_like(x))
+    flat = variation < 0.02
+    labels = np.full(len(x), -1)
+    labels[: u.size: 7] = 0          # sparse seeds on both walls
+    labels[u.size:2 * u.size: 7] = 1
+    fit = fit_label_planes(x, labels, np.ones(len(x)), 2, normals)
+    nbr_ok = (nbr_idx >= 0) & (nbr_dist <= 0.05)
+    args = (nbr_idx, nbr_ok, x, normals, normals, flat, fit, np.ones(2, bool), 0.03, np.cos(np.radians(25)), 0.001)
+    full = labels
+    for steps in range(1, 9):
+        full = propagate(full, *args)
+        assert np.array_equal(grow(labels, *args, steps=steps), full)
+    seeds = (labels >= 0).sum()
+    assert (full >= 0).sum() > 2 * seeds                                    # the walls did grow
+    assert np.array_equal(propagate(full, *args), full)                     # ... to a fixed point: the early exit ran

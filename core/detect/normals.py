@@ -80,7 +80,7 @@ def _weighted_pca(nb: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray
     cnt = w.sum(1)
     mean = np.einsum("nk,nkc->nc", w, nb) / cnt[:, None]
     cen = nb - mean[:, None, :]
-    cov = np.einsum("nk,nki,nkj->nij", w, cen, cen) / cnt[:, None, None]
+    cov = np.matmul((cen * w[:, :, None]).transpose(0, 2, 1), cen) / cnt[:, None, None]
     evals, evecs = np.linalg.eigh(cov)
     return evals, evecs, cnt
 

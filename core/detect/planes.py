@@ -36,7 +36,7 @@ from ..config import DetectConfig
 from ..errors import InputError
 from .normals import knn_neighbourhoods, pca_normals, pca_normals_at, voxel_downsample
 from .refit import fit_label_planes_robust, planarity
-from .region_growing import (absorb, adjacency_pairs, compact, components, merge_coplanar, propagate,
+from .region_growing import (absorb, adjacency_pairs, compact, components, grow, merge_coplanar,
                              split_disconnected, split_nonplanar, strict_edges)
 
 
@@ -127,9 +127,8 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
             labels = merged
             fit = refit(labels)
         plane_ok = fit.weight > 0
-        for _ in range(max(1, config.grow_steps)):
-            labels = propagate(labels, nbr_idx, nbr_ok, x, pca_n, in_n, flat, fit, plane_ok, dist_thr, cos_normal,
-                               own_bonus_m=0.1 * config.huber_scale_m)
+        labels = grow(labels, nbr_idx, nbr_ok, x, pca_n, in_n, flat, fit, plane_ok, dist_thr, cos_normal,
+                      own_bonus_m=0.1 * config.huber_scale_m, steps=config.grow_steps)
         labels = split_disconnected(labels, pi, pj, min_seed)
         free = labels < 0
         fresh = components(m, pi, pj, seed_edges, flat & free, min_seed)

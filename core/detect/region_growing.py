@@ -71,7 +71,8 @@ def split_disconnected(labels: np.ndarray, pi: np.ndarray, pj: np.ndarray, min_s
 
 def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, points: np.ndarray,
               pca_normals: np.ndarray, input_normals: np.ndarray, flat: np.ndarray, fit: LabelPlanes,
-              plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float) -> np.ndarray:
+              plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float,
+              rows: np.ndarray | None = None) -> np.ndarray:
     """One step of label growth/competition.
 
     Every point picks, among its own label and its neighbours' labels, the plane it is nearest to,
@@ -79,28 +80,52 @@ def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, point
     ``flat``, its PCA normal too) is within the normal angle of the plane. Near creases the PCA
     neighbourhood spans two surfaces, so only the input normal is tested there. The current label
     wins ties by ``own_bonus_m``. A point that fits none becomes -1. Labels thus only spread to
-    adjacent points, so separated coplanar surfaces stay apart.
+    adjacent points, so separated coplanar surfaces stay apart. ``rows``: only these points are
+    re-evaluated (the others keep their label); None = all.
     """
-    nb_lab = np.where(nbr_ok, labels[np.where(nbr_ok, nbr_idx, 0)], -1)
-    own = labels
+    rows = np.arange(len(labels)) if rows is None else rows
+    new = labels.copy()
+    if len(rows) == 0:
+        return new
+    ok_r = nbr_ok[rows]
+    nb_lab = np.where(ok_r, labels[np.where(ok_r, nbr_idx[rows], 0)], -1)
+    own = labels[rows]
     # interior points (every neighbour shares their label) only re-test their own plane
     frontier = (own < 0) | ((nb_lab >= 0) & (nb_lab != own[:, None])).any(1)
-    new = own.copy()
     inner = np.flatnonzero(~frontier)
     if len(inner):
-        new[inner] = np.where(_fits(own[inner][:, None], inner, points, pca_normals, input_normals, flat, fit,
-                                    plane_ok, distance_m, cos_normal)[1][:, 0], own[inner], -1)
+        fits = _fits(own[inner][:, None], rows[inner], points, pca_normals, input_normals, flat, fit, plane_ok,
+                     distance_m, cos_normal)[1][:, 0]
+        new[rows[inner]] = np.where(fits, own[inner], -1)
     front = np.flatnonzero(frontier)
     if len(front):
         cand = np.concatenate([own[front][:, None], nb_lab[front]], axis=1)    # (F, K+1)
-        dist, ok = _fits(cand, front, points, pca_normals, input_normals, flat, fit, plane_ok, distance_m,
+        dist, ok = _fits(cand, rows[front], points, pca_normals, input_normals, flat, fit, plane_ok, distance_m,
                          cos_normal)
         score = np.where(ok, dist, np.inf)
         score[:, 0] -= own_bonus_m
         best = np.argmin(score, axis=1)
-        rows = np.arange(len(front))
-        new[front] = np.where(ok[rows, best], cand[rows, best], -1)
+        idx = np.arange(len(front))
+        new[rows[front]] = np.where(ok[idx, best], cand[idx, best], -1)
     return new
+
+
+def grow(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, points: np.ndarray,
+         pca_normals: np.ndarray, input_normals: np.ndarray, flat: np.ndarray, fit: LabelPlanes,
+         plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float, steps: int) -> np.ndarray:
+    """``steps`` propagation steps against fixed planes. A point's step depends only on its own and its
+    neighbours' labels, so after the first step only the points where one of those changed are
+    re-evaluated (the same result as evaluating all), and a step that changes nothing ends the growth."""
+    rows = None
+    for _ in range(max(1, steps)):
+        new = propagate(labels, nbr_idx, nbr_ok, points, pca_normals, input_normals, flat, fit, plane_ok,
+                        distance_m, cos_normal, own_bonus_m, rows)
+        changed = new != labels
+        labels = new
+        if not changed.any():
+            break
+        rows = np.flatnonzero(changed | (nbr_ok & changed[nbr_idx]).any(1))
+    return labels
 
 
 def absorb(labels: np.ndarray, accepted: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray,
