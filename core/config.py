@@ -197,6 +197,11 @@ class ReconConfig:
     tsdf_truncation_voxels: float = 3.0
     #: read at most this many frames of the sequence (None = all)
     max_frames: int | None = None
+    #: mvs: estimate the room's wall direction once, from the line segments of frames spread over the whole
+    #: sequence, for the fragments whose own keyframes show no clear direction (core/geometry/mvs_lines.py)
+    room_wall_direction: bool = True
+    #: ... from at most this many frames
+    room_direction_frames: int = 48
     detect: DetectConfig = field(default_factory=DetectConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)

@@ -146,16 +146,39 @@ def _depth_views(frames: list[Frame]) -> list[DepthView]:
     return views
 
 
-def _mvs_views(frames: list[Frame], device: str, max_depth_m: float) -> list[DepthView]:
+def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
+               room_wall_yaw_deg: float | None = None) -> list[DepthView]:
     """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution."""
     try:
-        from .geometry.mvs import estimate_depth_maps
+        from .geometry.mvs import MvsConfig, estimate_depth_maps
     except ImportError as exc:
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
     depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames],
-                                 [f.pose for f in frames], device=device, max_depth_m=max_depth_m)
+                                 [f.pose for f in frames], device=device, max_depth_m=max_depth_m,
+                                 config=MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg))
     return [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
             for d, f in zip(depths, frames)]
+
+
+def room_wall_yaw_deg(sequence: FrameSequence, n_frames: int, max_frames: int) -> float | None:
+    """The room's dominant wall direction (yaw of a wall normal about world z, degrees in [0, 90)) from the
+    horizontal line segments of up to ``max_frames`` frames spread evenly over the first ``n_frames``
+    (core.geometry.mvs_lines); None when they show no clear direction. Frames that fail to load are
+    skipped here (the main loop reports them)."""
+    from .geometry.mvs_lines import wall_yaw_from_lines
+
+    if n_frames <= 0 or max_frames <= 0:
+        return None
+    colors, Ks, poses = [], [], []
+    for i in np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(int)):
+        try:
+            f = sequence.frame(int(i))
+        except PlanarReconError:
+            continue
+        colors.append(f.color)
+        Ks.append(f.K_color)
+        poses.append(f.pose)
+    return wall_yaw_from_lines(colors, Ks, poses)[0] if colors else None
 
 
 def _default_detector() -> Callable:
@@ -213,6 +236,8 @@ class Reconstructor:
         #: per fragment: keyframes, milliseconds per stage and in total, map size after it
         self.fragment_timings: list[dict[str, float]] = []
         self.n_fragments = 0
+        #: mvs: the room's wall direction from the whole sequence (degrees), None = unknown
+        self.room_wall_yaw_deg: float | None = None
         self.frames_done = 0
         self.frames_total = 0
         self.cancelled = False
@@ -288,6 +313,12 @@ class Reconstructor:
         poses = np.asarray(sequence.poses, dtype=np.float64)
         selector = KeyframeSelector(cfg.keyframe_translation_m, cfg.keyframe_rotation_deg)
         self._t_start = time.perf_counter()
+        if self.backend == "mvs" and cfg.room_wall_direction:
+            t0 = time.perf_counter()
+            self.room_wall_yaw_deg = room_wall_yaw_deg(sequence, n, cfg.room_direction_frames)
+            self.stage_ms["geometry"] += 1000.0 * (time.perf_counter() - t0)
+            logger.info("room wall direction: %s", "unclear" if self.room_wall_yaw_deg is None
+                        else f"{self.room_wall_yaw_deg:.1f} deg")
         pending: list[Frame] = []
         pending_idx: list[int] = []
         load_ms = 0.0
@@ -370,7 +401,7 @@ class Reconstructor:
         elif self.backend == "depth":
             views = _depth_views(frames)
         else:
-            views = _mvs_views(frames, self.device, max_depth)
+            views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg)
         if neural_planes is not None:
             pass
         elif views:

@@ -409,3 +409,46 @@ def test_wall_yaw_from_lines_follows_a_turned_world():
     yaw25, _ = wall_yaw_from_lines(colors, [K] * 3, turned)
     assert yaw0 is not None and abs((yaw0 + 45.0) % 90.0 - 45.0) < 1.0
     assert yaw25 is not None and abs((yaw25 - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
+
+
+def _uniform_room_keyframes(poses):
+    quads = room_scene(seed=0, textureless_walls=True)
+    for q in quads[:6]:
+        q.texture[:] = q.texture.reshape(-1, 3).mean(0).astype(np.uint8)
+    colors, _, _, K = render_keyframes(quads, poses)
+    return colors, K
+
+
+@pytest.mark.slow
+def test_room_wall_direction_fills_in_where_a_fragment_has_no_clear_lines():
+    """Noise textures give no line direction: the room's direction from the sequence is swept instead of
+    the stereo fallback; a fragment with clear lines of its own keeps them."""
+    poses = line_poses(3)
+    noisy, _, _, K = render_keyframes(room_scene(seed=0), poses)
+    plain = run_mvs(noisy, [K] * 3, poses)
+    given = run_mvs(noisy, [K] * 3, poses, config=MvsConfig(room_wall_yaw_deg=25.0))
+    assert given.wall_yaw_deg == pytest.approx(25.0) and given.wall_yaw_estimated
+    assert plain.wall_yaw_deg is None or abs((plain.wall_yaw_deg - 25.0 + 45.0) % 90.0 - 45.0) > 5.0
+    colors, K = _uniform_room_keyframes(poses)
+    own = run_mvs(colors, [K] * 3, poses, config=MvsConfig(room_wall_yaw_deg=25.0))
+    assert abs((own.wall_yaw_deg + 45.0) % 90.0 - 45.0) < 1.0
+
+
+def test_room_wall_yaw_from_frames_across_the_sequence():
+    """The pipeline's room direction: line directions of frames sampled over the sequence, in a world turned
+    by 25 degrees; a frame that fails to load is skipped."""
+    from planarrecon_blender.core.io.frames import Frame
+    from planarrecon_blender.core.pipeline import room_wall_yaw_deg
+
+    poses = [yaw_transform(25.0) @ P for P in line_poses(4)]
+    colors, K = _uniform_room_keyframes(line_poses(4))
+
+    class Sequence:
+        def frame(self, i):
+            if i == 2:
+                raise InputError("corrupt image", f"color/{i}.jpg")
+            return Frame(index=i, name=str(i), color=colors[i], K_color=K, pose=poses[i])
+
+    yaw = room_wall_yaw_deg(Sequence(), 4, 48)
+    assert yaw is not None and abs((yaw - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
+    assert room_wall_yaw_deg(Sequence(), 0, 48) is None

@@ -188,6 +188,26 @@ def test_auto_without_depth_runs_mvs():
     assert rec.backend == "mvs" and len(ups) == 1
 
 
+def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
+    # the direction is estimated once per run, before the first fragment, and handed to every fragment's stereo
+    from planarrecon_blender.core import pipeline
+
+    calls, seen = [], []
+    monkeypatch.setattr(pipeline, "room_wall_yaw_deg", lambda seq, n, k: calls.append((n, k)) or 12.5)
+    real = pipeline._mvs_views
+    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None: seen.append(yaw) or
+                        real(frames, dev, depth, yaw))
+    poses = orbit_poses(60, radius=0.3)[:6]
+    seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3))
+    list(rec.run(seq))
+    assert calls == [(6, 48)] and rec.room_wall_yaw_deg == 12.5 and set(seen) == {12.5}
+    calls.clear(), seen.clear()
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, room_wall_direction=False))
+    list(rec.run(seq))
+    assert calls == [] and rec.room_wall_yaw_deg is None and set(seen) == {None}
+
+
 class HoleySequence(MemorySequence):
     """Depth is all invalid on the frames listed in ``blank``."""
 

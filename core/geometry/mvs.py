@@ -73,6 +73,9 @@ class MvsConfig:
     #: estimate it from the keyframes' horizontal line segments (core/geometry/mvs_lines.py), falling back
     #: to the normals of the fronto-parallel stereo depth when the lines show no clear direction
     wall_yaw_from_lines: bool = True
+    #: the room's wall direction from frames across the whole sequence (degrees; None = unknown), set by the
+    #: pipeline: used where the fragment's own lines show no clear direction (instead of the stereo fallback)
+    room_wall_yaw_deg: float | None = None
     #: ZNCC window side, pixels at the working resolution (odd)
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
@@ -110,7 +113,8 @@ class MvsResult:
     neighbours: list[list[int]]
     #: yaw of the dominant wall normal (vertical sweeps, planar fill), degrees (None = unknown, not swept)
     wall_yaw_deg: float | None
-    #: True when wall_yaw_deg was estimated from the fragment, False when given or the fallback
+    #: True when wall_yaw_deg was estimated (from the fragment, or the room's from the sequence), False when
+    #: given or the fallback
     wall_yaw_estimated: bool
     #: wall-clock seconds per stage
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -529,6 +533,9 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         yaw_deg, _ = wall_yaw_from_lines([colors[r] for r in refs], [Ks_in[r] for r in refs],
                                          [poses_in[r] for r in refs])
         yaw_estimated = yaw_from_lines = yaw_deg is not None
+        if yaw_deg is None and cfg.room_wall_yaw_deg is not None:
+            yaw_deg = float(cfg.room_wall_yaw_deg) % 90.0
+            yaw_estimated = yaw_from_lines = True
     if yaw_deg is None and (cfg.sweep_vertical or cfg.planar_fill.enabled):
         fronto = [_photometric_filter(best[r], std[r], cfg, min_d, max_d) for r in refs]
         yaw_deg, _ = estimate_wall_yaw_deg(fronto, [rays[r] for r in refs], [Tt[r] for r in refs], h, w)
