@@ -147,7 +147,7 @@ def _depth_views(frames: list[Frame]) -> list[DepthView]:
 
 
 def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
-               room_wall_yaw_deg: float | None = None) -> list[DepthView]:
+               room_wall_yaw_deg: float | None = None, room_planes: tuple = ()) -> list[DepthView]:
     """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution."""
     try:
         from .geometry.mvs import MvsConfig, estimate_depth_maps
@@ -155,7 +155,7 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
     depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames],
                                  [f.pose for f in frames], device=device, max_depth_m=max_depth_m,
-                                 config=MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg))
+                                 config=MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes))
     return [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
             for d, f in zip(depths, frames)]
 
@@ -253,6 +253,11 @@ class Reconstructor:
         self.warnings.append(message)
         if update_messages is not None:
             update_messages.append(message)
+
+    def _room_planes(self) -> tuple:
+        """(normal, offset) of the map's walls, floors and ceilings so far (world frame)."""
+        return tuple((np.asarray(p.normal, float), float(p.offset)) for p in self._planes()
+                     if p.label in ("wall", "floor", "ceiling"))
 
     def _planes(self) -> list[Plane]:
         return list(self.plane_map.planes()) if self.plane_map is not None else []
@@ -401,7 +406,7 @@ class Reconstructor:
         elif self.backend == "depth":
             views = _depth_views(frames)
         else:
-            views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg)
+            views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg, self._room_planes())
         if neural_planes is not None:
             pass
         elif views:

@@ -391,6 +391,16 @@ def test_layout_takes_the_farthest_planes_beyond_the_cameras():
     # floor z = 0 (normal up, towards the camera) and wall x = 3 (normal -x); no ceiling
     assert got == sorted([((0.0, 0.0, 1.0), 0.0), ((-1.0, -0.0, -0.0), 3.0)])
 
+    # a fragment that saw only the cabinet front: the wall behind it, known from earlier fragments, wins;
+    # a known plane along none of the room's directions, or one between the cameras, is no candidate
+    near = {0: [fill([0, 0, 1], 0.0), fill([1, 0, 0], 2.0)]}
+    alone = layout.layout_planes(near, {0: pose}, axes, 20000, PlanarFillConfig())
+    assert any(np.allclose(n, [-1, 0, 0]) and abs(d - 2.0) < 1e-9 for n, d in alone)
+    known = [(np.array([-1.0, 0.0, 0.0]), 3.0), (np.array([0.6, 0.8, 0.0]), -1.0), (np.array([0.0, 1.0, 0.0]), 0.1)]
+    planes = layout.layout_planes(near, {0: pose}, axes, 20000, PlanarFillConfig(), known_planes_w=known)
+    got = sorted((tuple(np.round(n, 3)), round(d, 3)) for n, d in planes)
+    assert got == sorted([((0.0, 0.0, 1.0), 0.0), ((-1.0, -0.0, -0.0), 3.0)])
+
 
 def test_wall_yaw_from_lines_follows_a_turned_world():
     """Uniform room surfaces (their edges are the straight lines) and a textured table; the world turned

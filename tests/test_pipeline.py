@@ -195,13 +195,15 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
     calls, seen = [], []
     monkeypatch.setattr(pipeline, "room_wall_yaw_deg", lambda seq, n, k: calls.append((n, k)) or 12.5)
     real = pipeline._mvs_views
-    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None: seen.append(yaw) or
-                        real(frames, dev, depth, yaw))
+    rooms = []
+    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None, room=(): seen.append(yaw) or
+                        rooms.append(room) or real(frames, dev, depth, yaw, room))
     poses = orbit_poses(60, radius=0.3)[:6]
     seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
     rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3))
     list(rec.run(seq))
     assert calls == [(6, 48)] and rec.room_wall_yaw_deg == 12.5 and set(seen) == {12.5}
+    assert rooms[0] == ()       # the map's walls, floors and ceilings so far: none before the first fragment
     calls.clear(), seen.clear()
     rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, room_wall_direction=False))
     list(rec.run(seq))
@@ -505,3 +507,15 @@ def test_fallback_polygons_when_core_mesh_is_missing(tmp_path, monkeypatch):
     assert js["polygon_source"] == "fallback-convex-hull"
     assert [len(p["boundary"]) for p in js["planes"]] == [4, 4, 0]
     assert set(_read_ply(tmp_path / "planes_mesh.ply")["face"]["plane_id"]) == {1, 2}
+
+
+def test_room_planes_are_the_maps_walls_floors_and_ceilings():
+    class Map:
+        def planes(self):
+            mk = lambda i, label: Plane(id=i, normal=np.array([0.0, 0.0, 1.0]), offset=-0.1 * i,
+                                        points=np.zeros((0, 3), np.float32), support=1.0, label=label)
+            return [mk(1, "floor"), mk(2, "horizontal"), mk(3, "wall"), mk(4, "other"), mk(5, "ceiling")]
+
+    rec = Reconstructor(ReconConfig(), plane_map=Map())
+    rec.plane_map = Map()      # what run() does with the plane_map argument
+    assert [round(d, 3) for _, d in rec._room_planes()] == [-0.1, -0.3, -0.5]

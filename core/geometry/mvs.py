@@ -76,6 +76,10 @@ class MvsConfig:
     #: the room's wall direction from frames across the whole sequence (degrees; None = unknown), set by the
     #: pipeline: used where the fragment's own lines show no clear direction (instead of the stereo fallback)
     room_wall_yaw_deg: float | None = None
+    #: the room's bounding planes found so far (world (normal, offset) pairs, n . X + d = 0), set by the
+    #: pipeline from the map: candidates of the fragment's layout (core/geometry/mvs_layout.py) besides its
+    #: own fills, so a wall the fragment sees too little of to fill is still where the map has it
+    room_planes: tuple = ()
     #: ZNCC window side, pixels at the working resolution (odd)
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
@@ -585,7 +589,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if cfg.planar_fill.enabled:
         dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
                                          yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
-                                         cfg.planar_fill)
+                                         cfg.planar_fill, cfg.room_planes)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
@@ -610,7 +614,7 @@ def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
 def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[int]], refs: list[int],
                  Ks_w: list[np.ndarray], poses: list[np.ndarray], rays: list[torch.Tensor],
                  yaw_deg: float | None, yaw_trusted: bool, h: int, w: int, min_d: float, max_d: float,
-                 cfg: PlanarFillConfig) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+                 cfg: PlanarFillConfig, room_planes: tuple = ()) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
@@ -664,7 +668,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
             cam = rays_np[r][:, valid] * sparse[r].reshape(-1)[valid]
             pts.append((poses[r][:3, :3] @ cam).T + poses[r][:3, 3])
         room = layout_planes(fills, {r: poses[r] for r in refs}, axes_w, h * w, cfg,
-                             points_w=np.concatenate(pts) if pts else None)
+                             points_w=np.concatenate(pts) if pts else None, known_planes_w=room_planes)
         for r in refs:
             more, st = layout_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], poses[r], room,
                                     cfg, min_depth_m=min_d, max_depth_m=max_d)

@@ -4,8 +4,9 @@ Uniform walls, floor and ceiling often merge into one colour region (soft shadin
 and a region's own rim rarely fixes all of its planes. A fragment as a whole usually does: across its
 keyframes the accepted planar fills include the floor, some walls and often the ceiling. Those along the
 room's directions (world up and the two wall directions) are collected in the world frame and clustered
-by offset; per direction (+ and - of each axis) the room's bounding plane is the farthest cluster of
-some weight beyond all cameras (the floor below them, the ceiling above, walls at least a margin away;
+by offset, together with the room's planes the map already holds (walls, floors and ceilings of earlier
+fragments: a wall this fragment sees too little of to fill stays where it was found); per direction
+(+ and - of each axis) the room's bounding plane is the farthest cluster of some weight beyond all cameras (the floor below them, the ceiling above, walls at least a margin away;
 furniture fronts and tops, parallel to them, stand nearer). Seen from inside a
 box-like room, the visible room surface along a ray is the nearest bounding plane it meets; that depth
 fills the remaining holes of the uniform regions, one connected hole at a time, where
@@ -51,7 +52,8 @@ def _point_peaks(coords: np.ndarray, bin_m: float, min_count: float) -> list[tup
 
 def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], axes_w: np.ndarray,
                   image_px: int, cfg: PlanarFillConfig,
-                  points_w: np.ndarray | None = None) -> list[tuple[np.ndarray, float]]:
+                  points_w: np.ndarray | None = None,
+                  known_planes_w=()) -> list[tuple[np.ndarray, float]]:
     """The room's bounding planes (world n . X + d = 0, n towards the cameras) seen by a fragment.
 
     fills: per keyframe its accepted fills; poses: per keyframe its camera-to-world pose; axes_w: (3, 3)
@@ -59,7 +61,8 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
     pixels; a cluster needs cfg.layout_min_weight_fraction of one image); points_w: (N, 3) stereo points
     of the fragment, world frame: peaks of their coordinates along an axis are candidates too (a
     textured floor has stereo depth, not fills; not for the ceiling, which is rarely textured, while
-    furniture tops and lamps below it are)."""
+    furniture tops and lamps below it are); known_planes_w: (normal, offset) world planes of the room
+    found before (earlier fragments), candidates with just enough weight to count."""
     if len(axes_w) < 1 or not fills:
         return []
     centres = np.array([poses[r][:3, 3] for r in fills])
@@ -83,6 +86,11 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
                     continue  # stereo points above the cameras are furniture tops and lamps, not the ceiling
                 coords.append(c)
                 weights.append(count)
+        for n_k, d_k in known_planes_w:
+            c = float(np.asarray(n_k, float) @ axis)
+            if abs(c) >= cos_snap:
+                coords.append(-float(d_k) / c)
+                weights.append(min_weight)
         if not coords:
             continue
         order = np.argsort(coords)
