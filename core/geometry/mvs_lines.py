@@ -67,11 +67,8 @@ def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, 
 
 def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
                         min_peak_ratio: float = 8.0, min_weight_px: float = 400.0) -> tuple[float | None, float]:
-    """Dominant wall yaw (degrees, [0, 90)) of keyframes from their horizontal line directions.
-
-    The length-weighted yaw histogram (1-degree bins, circular, lightly smoothed) must peak at
-    min_peak_ratio times its median and gather min_weight_px of segment length within +-3 degrees;
-    the peak is refined by the weighted mean there. Returns (yaw or None, peak / median)."""
+    """Dominant wall yaw (degrees, [0, 90)) of keyframes from their horizontal line directions
+    (dominant_yaw of every frame's horizontal_line_yaws; frames with a non-finite pose are skipped)."""
     yaws, weights = [], []
     for color, K, T in zip(colors, Ks, poses):
         if not np.all(np.isfinite(T)):
@@ -79,6 +76,16 @@ def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
         y, w = horizontal_line_yaws(color, np.asarray(K, float), np.asarray(T, float))
         yaws.append(y)
         weights.append(w)
+    return dominant_yaw(yaws, weights, min_peak_ratio=min_peak_ratio, min_weight_px=min_weight_px)
+
+
+def dominant_yaw(yaws: list[np.ndarray], weights: list[np.ndarray], *, min_peak_ratio: float = 8.0,
+                 min_weight_px: float = 400.0) -> tuple[float | None, float]:
+    """The peak of line yaws (per frame, degrees in [0, 90)) weighted by segment length (pixels).
+
+    The length-weighted yaw histogram (1-degree bins, circular, lightly smoothed) must peak at
+    min_peak_ratio times its median and gather min_weight_px of segment length within +-3 degrees;
+    the peak is refined by the weighted mean there. Returns (yaw or None, peak / median)."""
     if not yaws:
         return None, 0.0
     yaw, wt = np.concatenate(yaws), np.concatenate(weights)
