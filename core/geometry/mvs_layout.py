@@ -6,8 +6,9 @@ keyframes the accepted planar fills include the floor, some walls and often the 
 room's directions (world up and the two wall directions) are collected in the world frame and clustered
 by offset, together with the room's planes the map already holds (walls, floors and ceilings of earlier
 fragments: a wall this fragment sees too little of to fill stays where it was found); per direction
-(+ and - of each axis) the room's bounding plane is the farthest cluster of some weight beyond all cameras (the floor below them, the ceiling above, walls at least a margin away;
-furniture fronts and tops, parallel to them, stand nearer). Seen from inside a
+(+ and - of each axis) the room's bounding plane is the farthest cluster of some weight beyond all
+cameras (the floor below them, the ceiling above, walls at least a margin away; furniture fronts and
+tops, parallel to them, stand nearer). Seen from inside a
 box-like room, the visible room surface along a ray is the nearest bounding plane it meets; that depth
 fills the remaining holes of the uniform regions, one connected hole at a time, where
   - the depths around and in the hole support it: some lie on it, few behind it (a room surface hides
