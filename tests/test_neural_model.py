@@ -169,3 +169,39 @@ def test_loss_decreases_when_fitting_one_fragment(frag):
         losses.append(log["total"])
     assert all(np.isfinite(losses))
     assert np.mean(losses[-2:]) < 0.75 * np.mean(losses[:2])
+
+
+def test_downsampled_fragment_keeps_rays_depth_and_labels(frag):
+    from planarrecon_blender.core.neural.data import downsample_fragment
+
+    small = downsample_fragment(frag, 48, 36)                            # half of 96x72
+    assert small.images.shape == (frag.n_views, 36, 48, 3)
+    assert np.allclose(small.K[:, 0, 0], frag.K[:, 0, 0] / 2) and np.allclose(small.K[:, :2, 2], frag.K[:, :2, 2] / 2)
+    # nearest neighbour: every kept label and depth comes from the full-size frame
+    assert set(np.unique(small.plane_ids)) <= set(np.unique(frag.plane_ids))
+    assert np.isin(small.depth_m[0], frag.depth_m[0]).all()
+    # area averaging: the mean colour is kept
+    assert abs(small.images.mean() - frag.images.mean()) < 1.0
+
+
+def test_synth_room_fragments_are_written_with_consistent_ground_truth(tmp_path):
+    from planarrecon_blender.core.neural.data import generate_synth_fragments
+
+    paths = generate_synth_fragments(tmp_path, 1, first_seed=5, width=64, height=48, frames=45)
+    assert paths, "a 45-frame synth room gives at least one fragment of 9 keyframes"
+    f = load_fragment(paths[0])
+    assert f.images.shape == (9, 48, 64, 3) and f.depth_m.shape == (9, 48, 64)
+    labelled = f.plane_ids > 0
+    assert labelled.mean() > 0.3 and np.isin(np.unique(f.plane_ids[labelled]), f.table_ids).all()
+    # every labelled pixel's back-projected point lies on its plane (exact depth, no noise)
+    v = 0
+    ys, xs = np.nonzero(labelled[v] & (f.depth_m[v] > 0))
+    z = f.depth_m[v, ys, xs]
+    K, T = f.K[v], f.poses[v]
+    cam = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0] * z, (ys + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+    world = cam @ T[:3, :3].T + T[:3, 3]
+    row = {int(i): k for k, i in enumerate(f.table_ids)}
+    rows = np.array([row[int(i)] for i in f.plane_ids[v, ys, xs]])
+    resid = np.abs(np.einsum("ij,ij->i", world, f.table_normals[rows]) + f.table_offsets[rows])
+    assert np.median(resid) < 0.01
+    assert generate_synth_fragments(tmp_path, 1, first_seed=5, width=64, height=48, frames=45) == paths  # kept

@@ -1,9 +1,11 @@
 """``planarrecon train --data DIR --out DIR``: train the ``neural`` backend's fragment network.
 
-    planarrecon train --data FRAGS --out RUN [--generate N] [--steps N] [--threads 1]
+    planarrecon train --data FRAGS --out RUN [--generate N] [--generate-synth N] [--steps N] [--threads 1]
                       [--time-limit MIN] [--val VAL_FRAGS] [--no-resume]
 
---generate N first writes N analytic training rooms into --data (seeded, existing files kept).
+--generate N first writes N analytic training rooms into --data (seeded, existing files kept);
+--generate-synth N the fragments of N rendered synth rooms (preview renderer, seeds from
+--synth-seed), closer to real frames than the analytic rooms.
 A run resumes from RUN/last.pt unless --no-resume. RUN/weights.pt is what the backend loads
 (``PLANARRECON_NEURAL_WEIGHTS=RUN/weights.pt planarrecon reconstruct ... --geometry neural``).
 """
@@ -39,6 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--generate", type=int, default=0, metavar="N",
                         help="first write N analytic room fragments into --data (existing ones are kept)")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the first generated room (default 0)")
+    parser.add_argument("--generate-synth", type=int, default=0, metavar="N",
+                        help="first write the fragments of N rendered synth rooms into --data (preview renderer; "
+                             "existing rooms are kept)")
+    parser.add_argument("--synth-seed", type=int, default=200, help="seed of the first rendered synth room (default 200)")
     parser.add_argument("--steps", type=int, default=1000, help="training steps, one fragment each (default 1000)")
     parser.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     parser.add_argument("--seed", type=int, default=1, help="seed of weights and fragment order (default 1)")
@@ -66,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..errors import InputError
-    from ..neural.data import generate_room_fragments
+    from ..neural.data import generate_room_fragments, generate_synth_fragments
     from ..neural.model import ModelConfig
     from ..neural.train import Trainer, TrainConfig
 
@@ -86,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
     if args.generate > 0:
         log(f"generating {args.generate} room fragments in {args.data}")
         generate_room_fragments(args.data, args.generate, args.data_seed)
+    if args.generate_synth > 0:
+        log(f"rendering {args.generate_synth} synth rooms into {args.data}")
+        generate_synth_fragments(args.data, args.generate_synth, args.synth_seed, log=log)
     mcfg = ModelConfig()
     if args.image_size is not None:
         mcfg.image_width, mcfg.image_height = args.image_size

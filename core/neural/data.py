@@ -361,3 +361,59 @@ def generate_room_fragments(folder: str | Path, count: int, first_seed: int = 0,
                 log(f"wrote {path.name}")
         out.append(path)
     return out
+
+
+def downsample_fragment(frag: Fragment, width: int, height: int) -> Fragment:
+    """The fragment at ``width x height``: colour by area averaging (as the network's input
+    resize does), depth and plane ids by nearest neighbour, intrinsics scaled (pixel centres +0.5)."""
+    import cv2
+
+    h, w = frag.images.shape[1:3]
+    if (w, h) == (width, height):
+        return frag
+    s = np.diag([width / w, height / h, 1.0])
+    imgs = np.stack([cv2.resize(im, (width, height), interpolation=cv2.INTER_AREA) for im in frag.images])
+    depth = np.stack([cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST) for d in frag.depth_m])
+    ids = np.stack([cv2.resize(i.astype(np.int32), (width, height), interpolation=cv2.INTER_NEAREST)
+                    for i in frag.plane_ids])
+    return Fragment(imgs, depth, ids, s[None] @ frag.K, frag.poses, frag.table_ids, frag.table_normals,
+                    frag.table_offsets, name=frag.name)
+
+
+def generate_synth_fragments(folder: str | Path, count: int, first_seed: int = 0, width: int = 256,
+                             height: int = 192, frames: int = 90, render_scale: int = 2, log=None) -> list[Path]:
+    """Write the fragments of ``count`` rendered synth rooms (seeds ``first_seed`` ...) into ``folder``
+    as ``synth<seed>_<k>.npz``; rooms whose files exist are skipped.
+
+    Each room is a ``planarrecon synth`` scene (the numpy 'preview' renderer: shaded materials, a
+    headlight, sensor noise; exact depth) of ``frames`` frames at ``render_scale`` times the
+    training size, split into fragments by the pipeline's keyframe rule and area-downsampled to
+    ``width x height``, as the network sees bench frames. The scene folder itself is temporary.
+    """
+    import shutil
+    import tempfile
+
+    from ..synth.generate import SynthOptions, synthesize
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out: list[Path] = []
+    for seed in range(first_seed, first_seed + count):
+        done = sorted(folder.glob(f"synth{seed:05d}_*.npz"))
+        if done:
+            out.extend(done)
+            continue
+        tmp = Path(tempfile.mkdtemp(prefix=f"synth{seed}_"))
+        try:
+            opts = SynthOptions(seed=seed, frames=frames, width=width * render_scale, height=height * render_scale,
+                                depth_noise=False, engine="preview", overwrite=True)
+            synthesize(tmp / "scene", opts, log=lambda _msg: None)
+            for k, frag in enumerate(synth_fragments(tmp / "scene")):
+                frag = downsample_fragment(frag, width, height)
+                frag.name = f"synth{seed}_{k}"
+                out.append(save_fragment(folder / f"synth{seed:05d}_{k}.npz", frag))
+            if log is not None:
+                log(f"wrote the fragments of synth room {seed}")
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
