@@ -202,6 +202,8 @@ class ReconConfig:
     room_wall_direction: bool = True
     #: ... from at most this many frames
     room_direction_frames: int = 48
+    #: neural: full | no_plane_branch | no_voting_branch (the paper's clustering ablations, core/neural/backend.py)
+    neural_variant: str = "full"
     detect: DetectConfig = field(default_factory=DetectConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)

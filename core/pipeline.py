@@ -372,7 +372,7 @@ class Reconstructor:
         if getattr(self, "_neural", None) is None or self._neural_device != self.device:
             from .neural.backend import NeuralBackend
 
-            self._neural = NeuralBackend(device=self.device)
+            self._neural = NeuralBackend(device=self.device, variant=self.config.neural_variant)
             self._neural_device = self.device
         det = self._neural.detect(frames, max_depth_m=max_depth)
         timings["detect"] = det.timings_ms.get("cluster", 0.0)

@@ -150,3 +150,56 @@ def test_train_command_generates_rooms_trains_and_writes_weights(tmp_path):
     model, info = load_model(out / WEIGHTS_NAME)
     assert info["step"] == 1 and model.config.level_channels == (8, 8, 8) and model.config.image_width == 64
     assert '"step": 1' in (out / "train.log").read_text()
+
+
+def test_geometric_normals_of_a_flat_patch_face_the_cameras():
+    from planarrecon_blender.core.neural.backend import geometric_normals
+
+    g = np.stack(np.meshgrid(np.arange(-10, 10), np.arange(-10, 10), indexing="ij"), -1).reshape(-1, 2) * 0.04
+    pts = np.column_stack([g[:, 0], np.full(len(g), 2.0), g[:, 1]])     # the plane y = 2 m, cameras at the origin
+    n = geometric_normals(torch.as_tensor(pts, dtype=torch.float32), 0.04).numpy()
+    assert np.allclose(n, [0.0, -1.0, 0.0], atol=1e-5)
+
+
+def test_each_clustering_ablation_scores_below_the_full_model_on_oracle_inputs():
+    """The paper's ablations, fed with ground-truth voxel predictions: grouping without the votes
+    splits planes into pieces, planes without the plane branch are less accurate."""
+    from planarrecon_blender.core.neural.evaluate import oracle_fragment_scores
+
+    frag = tiny_fragment(5)
+    full = oracle_fragment_scores(frag)
+    no_vote = oracle_fragment_scores(frag, variant="no_voting_branch")
+    no_plane = oracle_fragment_scores(frag, variant="no_plane_branch")
+    assert full["fscore"] > 0.9 and full["sc"] > 0.9
+    assert no_vote["sc"] < full["sc"] - 0.1 and no_vote["fscore"] < full["fscore"]
+    assert no_plane["acc_m"] > full["acc_m"] and no_plane["fscore"] < full["fscore"]
+
+
+def test_unknown_neural_variant_is_refused():
+    model = PlanarReconNet(tiny_config()).eval()
+    with pytest.raises(InputError, match="unknown neural variant"):
+        NeuralBackend(model=model, variant="no_backbone")
+
+
+@pytest.mark.parametrize("variant", ["no_plane_branch", "no_voting_branch"])
+def test_ablated_backend_returns_fragment_planes_in_the_pipeline_form(variant):
+    torch.manual_seed(0)
+    model = PlanarReconNet(tiny_config()).eval()
+    frag = tiny_fragment(11)
+    det = NeuralBackend(model=model, variant=variant).detect_arrays(list(frag.images), frag.K, frag.poses)
+    assert det.points.shape == det.normals.shape and det.labels.shape == (len(det.points),)
+    assert all(isinstance(p, FragmentPlane) and np.isclose(np.linalg.norm(p.normal), 1.0) for p in det.planes)
+
+
+def test_reconstruct_command_passes_the_neural_variant_to_the_config():
+    import argparse
+
+    from planarrecon_blender.core.bench.runner import NEURAL_ABLATIONS
+    from planarrecon_blender.core.commands import reconstruct
+
+    parser = argparse.ArgumentParser()
+    reconstruct.add_arguments(parser)
+    for extra in NEURAL_ABLATIONS.values():                       # what the bench's ablation rows pass
+        args = parser.parse_args(["seq", "--out", "o", "--geometry", "neural"] + extra)
+        assert reconstruct.config_from_args(args).neural_variant == extra[-1]
+    assert reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o"])).neural_variant == "full"

@@ -83,15 +83,23 @@ def _cm(x):
     return None if x is None else 100.0 * x
 
 
-def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extra: list[str]) -> Row:
-    """Reconstruct ``scene`` with ``backend`` in a child process, then evaluate."""
-    out = out_root / scene.name / backend
+#: the neural backend's ablation rows (the paper's Table 4): row label -> reconstruct arguments
+NEURAL_ABLATIONS = {"neural w/o plane branch": ["--neural-variant", "no_plane_branch"],
+                    "neural w/o voting branch": ["--neural-variant", "no_voting_branch"]}
+
+
+def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extra: list[str],
+                    label: str | None = None) -> Row:
+    """Reconstruct ``scene`` with ``backend`` (plus ``extra`` arguments) in a child process, then
+    evaluate; the row is called ``label`` (default: the backend)."""
+    label = label or backend
+    out = out_root / scene.name / label.replace(" ", "_").replace("/", "")
     out.mkdir(parents=True, exist_ok=True)
     cmd = CLI + ["reconstruct", str(scene), "--out", str(out), "--geometry", backend, "--device", device,
                  "--quiet", "--save-surface", "--texture-report"] + extra
     code, wall, peak = run_measured(cmd, out / "reconstruct.log")
     if code != 0:
-        return Row(backend, scene.name, {}, note=f"failed (exit {code}, see {out / 'reconstruct.log'})")
+        return Row(label, scene.name, {}, note=f"failed (exit {code}, see {out / 'reconstruct.log'})")
     info = json.loads((out / "planes.json").read_text())
     timings = info.get("timings", {})
     n_kf = max(1, int(timings.get("keyframes", 0) or 0))
@@ -103,7 +111,7 @@ def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extr
         tq = json.loads(tq_path.read_text())
         metrics.update(tex_PSNR_dB=tq.get("psnr_db"), tex_PSNR_exp_dB=tq.get("psnr_exposure_db"), tex_SSIM=tq.get("ssim"),
                        tris_per_plane=tq.get("triangles_per_plane_median"), texturing_s=tq.get("texturing_s"))
-    return Row(backend, scene.name, metrics, stages, peak, len(info.get("planes", [])), n_kf)
+    return Row(label, scene.name, metrics, stages, peak, len(info.get("planes", [])), n_kf)
 
 
 def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:

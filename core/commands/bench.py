@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synth-engine", default="cycles", choices=["cycles", "workbench", "preview"],
                         help="colour renderer of the generated scenes (depth and GT are exact with every engine)")
     parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
+    parser.add_argument("--ablations", action="store_true",
+                        help="with the neural backend, also the paper's ablation rows (without the plane branch, "
+                             "without the voting branch)")
     parser.add_argument("--no-peers", action="store_true", help="skip the Open3D peers")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--long-frames", type=int, default=0, metavar="N",
@@ -57,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
                 for peer in runner.peer_rows(scene, work, row):
                     rows.append(peer)
                     print(f"  {peer.method}: {peer.metrics}", flush=True)
+            if backend == "neural" and args.ablations:
+                for label, extra in runner.NEURAL_ABLATIONS.items():
+                    rows.append(runner.reconstruct_row(scene, work, "neural", args.device, extra, label))
+                    print(f"  {label}: {rows[-1].metrics or rows[-1].note}", flush=True)
     table = runner.median_table(rows) if rows else ""
     long_rows = []
     if args.long_frames > 0:

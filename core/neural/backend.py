@@ -7,6 +7,11 @@ as ``core.detect.planes.FragmentPlane`` records in the world frame, ready for
 ``core.track.plane_map.PlaneMap.integrate``, plus the fragment's surface points (the voxels that
 hold the surface, moved onto their predicted plane).
 
+Ablations (the paper's Table 4 rows, chosen at inference as the paper does): ``variant=
+"no_plane_branch"`` groups the voxels by their shifted positions alone and takes normals from the
+geometry (PCA of the occupied voxels) instead of the plane head; ``"no_voting_branch"`` groups them
+by normal and unshifted voxel position.
+
 Weights: the file named by the environment variable ``PLANARRECON_NEURAL_WEIGHTS``, else the
 shipped ``weights/planarrecon_neural.pt`` next to this module, when there is one.
 """
@@ -24,6 +29,8 @@ import torch
 from ..errors import InputError, PlanarReconError
 
 ENV_WEIGHTS = "PLANARRECON_NEURAL_WEIGHTS"
+#: the full model and the paper's two clustering ablations
+VARIANTS = ("full", "no_plane_branch", "no_voting_branch")
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "planarrecon_neural.pt"
 
 
@@ -74,10 +81,13 @@ class NeuralBackend:
 
     def __init__(self, weights: str | Path | None = None, device: str = "cpu", cluster_config=None,
                  min_plane_points: int = 30, inlier_distance_m: float = 0.05, model=None,
-                 occupancy_threshold: float | None = None):
+                 occupancy_threshold: float | None = None, variant: str = "full"):
         from .cluster import MeanShiftConfig
         from .train import load_model
 
+        if variant not in VARIANTS:
+            raise InputError(f"unknown neural variant {variant!r} (choose from {', '.join(VARIANTS)})")
+        self.variant = variant
         self.device = torch.device(device)
         if model is None:
             path = Path(weights) if weights is not None else require_weights()
@@ -121,19 +131,45 @@ class NeuralBackend:
         final = outputs[-1]
         dec = decode_voxels(final, self.model.anchors, cfg.distance_scale_m)
         occ = dec["prob"] > self.occupancy_threshold
-        det = planes_from_voxels(dec["plane_point"][occ], dec["normal"][occ], dec["distance_m"][occ],
-                                 dec["vote"][occ], dec["prob"][occ], final.voxel_m, inp.local_from_world,
-                                 self.cluster_config, self.min_plane_points, self.inlier_distance_m)
+        points, normals, dist, votes, cluster_normals = ablated_inputs(
+            self.variant, final.centres[occ], dec["plane_point"][occ], dec["normal"][occ], dec["distance_m"][occ],
+            dec["vote"][occ], final.voxel_m)
+        det = planes_from_voxels(points, normals, dist, votes, dec["prob"][occ], final.voxel_m, inp.local_from_world,
+                                 self.cluster_config, self.min_plane_points, self.inlier_distance_m,
+                                 cluster_normals=cluster_normals)
         det.voxels = voxels
         timings["cluster"] = 1000.0 * (time.perf_counter() - t1)
         det.timings_ms = timings
         return det
 
 
-def planes_from_voxels(plane_points: torch.Tensor, normals: torch.Tensor, distances_m: torch.Tensor,
+def ablated_inputs(variant: str, centres: torch.Tensor, plane_points: torch.Tensor, normals: torch.Tensor,
+                   distances_m: torch.Tensor, votes: torch.Tensor, voxel_m: float):
+    """The clustering inputs of a variant (see ``VARIANTS``): (plane_points, normals, distances_m,
+    votes, cluster_normals). Without the voting branch the votes are the voxel centres; without
+    the plane branch the points are the voxel centres, the normals geometric (PCA), the distances
+    unknown (None: measured to the cluster's fitted plane) and the grouping uses the votes alone."""
+    if variant == "no_voting_branch":
+        return plane_points, normals, distances_m, centres, True
+    if variant == "no_plane_branch":
+        return centres, geometric_normals(centres, voxel_m), None, votes, False
+    return plane_points, normals, distances_m, votes, True
+
+
+def geometric_normals(centres: torch.Tensor, voxel_m: float) -> torch.Tensor:
+    """Unit normals (N, 3) of voxel centres (N, 3) (local metres, cameras near the origin) from
+    the PCA of their 26 nearest neighbours within 3 voxels, turned towards the origin."""
+    from ..detect.normals import pca_normals_at
+
+    pts = centres.cpu().numpy().astype(np.float64)
+    n = pca_normals_at(pts, np.arange(len(pts)), 26, 3.0 * voxel_m, -pts)
+    return torch.as_tensor(n, dtype=centres.dtype, device=centres.device)
+
+
+def planes_from_voxels(plane_points: torch.Tensor, normals: torch.Tensor, distances_m: torch.Tensor | None,
                        votes: torch.Tensor, probs: torch.Tensor, voxel_m: float, local_from_world: np.ndarray,
                        cluster_config=None, min_plane_points: int = 30,
-                       inlier_distance_m: float = 0.05) -> NeuralDetection:
+                       inlier_distance_m: float = 0.05, cluster_normals: bool = True) -> NeuralDetection:
     """Cluster occupied voxels (local frame) into world-frame FragmentPlanes.
 
     plane_points (N, 3): voxel centres moved onto their predicted plane; normals (N, 3) unit;
@@ -141,18 +177,30 @@ def planes_from_voxels(plane_points: torch.Tensor, normals: torch.Tensor, distan
     probabilities; all local metres. A plane's points are its members whose voxel holds the surface
     (|distance| <= half the voxel diagonal) and that lie within ``inlier_distance_m`` of the
     cluster's plane; clusters with fewer than ``min_plane_points`` such points are dropped.
+    ``cluster_normals=False`` groups by the votes alone (the normals still fit the planes);
+    ``distances_m=None`` measures each voxel's distance to its cluster's plane instead (the
+    points are moved onto it; unclustered voxels are no surface).
     """
     from ..detect.planes import FragmentPlane
     from .cluster import cluster_voxels, fit_cluster_planes
 
     if len(plane_points) == 0:
         return _empty([], {})
-    labels = cluster_voxels(normals, votes, probs, cluster_config).cpu().numpy()
+    labels = cluster_voxels(normals if cluster_normals else torch.zeros_like(normals), votes, probs,
+                            cluster_config).cpu().numpy()
     pts_np = plane_points.cpu().numpy().astype(np.float64)
     n_np = normals.cpu().numpy().astype(np.float64)
     w_np = probs.cpu().numpy().astype(np.float64)
-    surface = (distances_m.abs() <= 0.5 * np.sqrt(3) * voxel_m).cpu().numpy()
     n_l, d_l = fit_cluster_planes(pts_np, n_np, labels, w_np)
+    if distances_m is None:                                             # distance to the cluster's plane
+        lab0 = np.maximum(labels, 0)
+        dist_np = np.where(labels >= 0, (pts_np * n_l[lab0]).sum(1) + d_l[lab0], np.inf) if len(n_l) \
+            else np.full(len(labels), np.inf)
+        pts_np = np.where(np.isfinite(dist_np)[:, None], pts_np - np.nan_to_num(dist_np, posinf=0.0)[:, None] * n_l[lab0]
+                          if len(n_l) else pts_np, pts_np)
+        surface = np.abs(dist_np) <= 0.5 * np.sqrt(3) * voxel_m
+    else:
+        surface = (distances_m.abs() <= 0.5 * np.sqrt(3) * voxel_m).cpu().numpy()
     L = np.asarray(local_from_world, np.float64)
     R, t = L[:3, :3], L[:3, 3]
 

@@ -172,11 +172,12 @@ def validation_metrics(model, files: list[Path]) -> dict:
     return {k: round(v, 4) for k, v in _mean(rows).items()}
 
 
-def oracle_detection(frag: Fragment, max_depth_m: float = 3.0, voxel_m: float = 0.04, cluster_config=None):
+def oracle_detection(frag: Fragment, max_depth_m: float = 3.0, voxel_m: float = 0.04, cluster_config=None,
+                     variant: str = "full"):
     """The decoding + clustering stage fed with ground truth: GT occupancy, normals, distances and
-    centroid votes on the fragment's 4 cm grid (near the surface). Returns (NeuralDetection,
-    FragmentTargets, local_from_world)."""
-    from .backend import planes_from_voxels
+    centroid votes on the fragment's 4 cm grid (near the surface), clustered as ``variant`` (see
+    ``backend.VARIANTS``). Returns (NeuralDetection, FragmentTargets, local_from_world)."""
+    from .backend import ablated_inputs, planes_from_voxels
     from .data import anchor_normals, local_frame
 
     L = local_frame(frag.poses)
@@ -191,14 +192,18 @@ def oracle_detection(frag: Fragment, max_depth_m: float = 3.0, voxel_m: float = 
     gt = targets.at(centres, voxel_m)
     m = gt["occupied"] & (gt["label"] >= 0)
     c = centres[m]
-    det = planes_from_voxels(c + gt["distance_m"][m, None] * gt["normal"][m], gt["normal"][m], gt["distance_m"][m],
-                             c + gt["offset_m"][m], torch.ones(int(m.sum())), voxel_m, L, cluster_config)
+    points, normals, dist, votes, cluster_normals = ablated_inputs(
+        variant, c, c + gt["distance_m"][m, None] * gt["normal"][m], gt["normal"][m], gt["distance_m"][m],
+        c + gt["offset_m"][m], voxel_m)
+    det = planes_from_voxels(points, normals, dist, votes, torch.ones(int(m.sum())), voxel_m, L, cluster_config,
+                             cluster_normals=cluster_normals)
     return det, targets, L
 
 
-def oracle_fragment_scores(frag: Fragment, max_depth_m: float = 3.0, voxel_m: float = 0.04, cluster_config=None) -> dict:
+def oracle_fragment_scores(frag: Fragment, max_depth_m: float = 3.0, voxel_m: float = 0.04, cluster_config=None,
+                           variant: str = "full") -> dict:
     """Upper bound of the decoding + clustering stage (``oracle_detection``), scored like the network."""
-    det, targets, L = oracle_detection(frag, max_depth_m, voxel_m, cluster_config)
+    det, targets, L = oracle_detection(frag, max_depth_m, voxel_m, cluster_config, variant)
     gt_pts, gt_ids = gt_points_world(targets, L)
     return score_planes(det.points, det.labels, gt_pts, gt_ids)
 
