@@ -21,6 +21,7 @@ COMMANDS = {
     "bench": (".commands.bench", "speed and quality on synthetic rooms, peers side by side"),
     "blend": (".commands.blend", "headless batch: sequences -> .blend (+ .glb) through bpy"),
     "train": (".commands.train", "train the neural backend's fragment network on synthetic rooms"),
+    "train-tracker": (".commands.train_tracker", "train the learned tracker on reconstructions of synthetic rooms"),
 }
 
 

@@ -80,6 +80,9 @@ class TrackConfig:
     match_offset_m: float = 0.08
     #: min voxel overlap (intersection over the smaller plane) to match
     match_min_overlap: float = 0.05
+    #: decide the matches with the learned matcher (attention + Sinkhorn, core/track/learned.py, its shipped
+    #: weights) instead of the gates and costs above; the candidates still come from the voxel hash
+    learned_tracking: bool = False
     #: merge map planes whose normals are within this angle, degrees
     merge_angle_deg: float = 10.0
     #: ... and whose offsets are within this distance, metres, and that touch

@@ -191,7 +191,12 @@ def _default_detector() -> Callable:
 def _default_plane_map(voxel_size_m: float, track_config: Any) -> Any:
     from .track.plane_map import PlaneMap
 
-    return PlaneMap(voxel_size_m, track_config)
+    plane_map = PlaneMap(voxel_size_m, track_config)
+    if getattr(track_config, "learned_tracking", False):
+        from .track.learned import LearnedMatcher
+
+        plane_map.matcher = LearnedMatcher.load()
+    return plane_map
 
 
 def _ids(changes: Any, name: str) -> list[int]:

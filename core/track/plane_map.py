@@ -102,6 +102,9 @@ class PlaneMap:
         self._records: dict[int, _Record] = {}
         self._next_id = 1
         self._lock = threading.RLock()
+        #: None: the geometric rule (gates + Hungarian); else an object with ``assign(MatchInputs)``
+        #: (core.track.learned.LearnedMatcher)
+        self.matcher = None
 
     # ------------------------------------------------------------------ queries
     def __len__(self) -> int:
@@ -195,7 +198,11 @@ class PlaneMap:
             c_voxels = np.array([len(self._records[int(i)].keys) for i in table.candidates])
             cost, feasible = match_cost(table, f_normals, f_voxels, c_normals, c_voxels, cfg.match_angle_deg,
                                         cfg.match_offset_m, cfg.match_min_overlap)
-            column, primary = assign(cost, feasible)
+            if self.matcher is None:
+                column, primary = assign(cost, feasible)
+            else:
+                column, primary = self.matcher.assign(self._match_inputs(table, fv, f_normals, f_offsets, f_voxels,
+                                                                         cost, feasible))
             target[column >= 0] = table.candidates[column[column >= 0]]
 
         first_new_id = self._next_id            # ids are never reused: smaller ids existed before
@@ -273,6 +280,24 @@ class PlaneMap:
                          candidates=[int(c) for c in table.candidates],
                          matches={orig_index[i]: resolve(t) for i, t in matches.items()
                                   if resolve(t) not in gone})
+
+    def _match_inputs(self, table, fv, f_normals, f_offsets, f_voxels, cost, feasible):
+        """The learned matcher's view of this fragment's matching problem (core.track.learned)."""
+        from .learned import MatchInputs
+
+        n_f = len(f_normals)
+        cnt = np.maximum(np.bincount(fv.plane, minlength=n_f), 1).astype(float)
+        f_cent = np.stack([np.bincount(fv.plane, weights=fv.points[:, k], minlength=n_f) for k in range(3)], 1) / cnt[:, None]
+        recs = [self._records[int(i)] for i in table.candidates]
+        c_normals, c_offsets = self._params(table.candidates)
+        inp = MatchInputs(f_normals, f_offsets, f_voxels, f_cent, c_normals, c_offsets,
+                          np.array([len(r.keys) for r in recs]), np.stack([r.points.mean(0) for r in recs]),
+                          np.array([len(r.fragments_seen) for r in recs]), table.overlap_voxels, table.offset_m,
+                          feasible, np.where(feasible, cost, 3.0))
+        if getattr(self.matcher, "wants_points", False):
+            inp.f_points = [fv.points[fv.plane == i] for i in range(n_f)]
+            inp.c_points = [r.points.copy() for r in recs]
+        return inp
 
     # ------------------------------------------------------------------ support bookkeeping
     def _add_observations(self, rec: _Record, keys: np.ndarray, pts: np.ndarray) -> None:
