@@ -81,8 +81,13 @@ class TrackConfig:
     #: min voxel overlap (intersection over the smaller plane) to match
     match_min_overlap: float = 0.05
     #: decide the matches with the learned matcher (attention + Sinkhorn, core/track/learned.py, its shipped
-    #: weights) instead of the gates and costs above; the candidates still come from the voxel hash
-    learned_tracking: bool = False
+    #: weights) instead of the gates and costs above; the candidates still come from the voxel hash.
+    #: None = the backend's default: on for neural (the paper's setting), off for depth and mvs
+    learned_tracking: bool | None = None
+
+    def uses_learned_tracking(self, backend: str) -> bool:
+        """Whether the map of a run with this geometry backend matches with the learned tracker."""
+        return backend == "neural" if self.learned_tracking is None else bool(self.learned_tracking)
     #: merge map planes whose normals are within this angle, degrees
     merge_angle_deg: float = 10.0
     #: ... and whose offsets are within this distance, metres, and that touch

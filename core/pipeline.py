@@ -188,11 +188,11 @@ def _default_detector() -> Callable:
     return detect_fragment_planes
 
 
-def _default_plane_map(voxel_size_m: float, track_config: Any) -> Any:
+def _default_plane_map(voxel_size_m: float, track_config: Any, backend: str = "depth") -> Any:
     from .track.plane_map import PlaneMap
 
     plane_map = PlaneMap(voxel_size_m, track_config)
-    if getattr(track_config, "learned_tracking", False):
+    if track_config.uses_learned_tracking(backend):
         from .track.learned import LearnedMatcher
 
         plane_map.matcher = LearnedMatcher.load()
@@ -311,7 +311,7 @@ class Reconstructor:
                              "use --geometry mvs or auto", getattr(sequence, "scene_dir", sequence.name))
         self.device = resolve_device(cfg.device)
         self.plane_map = self._plane_map_arg if self._plane_map_arg is not None else \
-            _default_plane_map(cfg.voxel_size_m, cfg.track)
+            _default_plane_map(cfg.voxel_size_m, cfg.track, self.backend)
         detector = self._detector or _default_detector()
 
         n = len(sequence)

@@ -200,6 +200,14 @@ def test_reconstruct_command_passes_the_neural_variant_to_the_config():
     parser = argparse.ArgumentParser()
     reconstruct.add_arguments(parser)
     for extra in NEURAL_ABLATIONS.values():                       # what the bench's ablation rows pass
-        args = parser.parse_args(["seq", "--out", "o", "--geometry", "neural"] + extra)
-        assert reconstruct.config_from_args(args).neural_variant == extra[-1]
-    assert reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o"])).neural_variant == "full"
+        cfg = reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o", "--geometry", "neural"] + extra))
+        if extra[0] == "--neural-variant":
+            assert cfg.neural_variant == extra[-1] and cfg.track.uses_learned_tracking("neural")
+        else:
+            assert extra == ["--no-learned-tracking"] and cfg.neural_variant == "full"
+            assert not cfg.track.uses_learned_tracking("neural")
+    cfg = reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o"]))
+    assert cfg.neural_variant == "full"
+    assert cfg.track.uses_learned_tracking("neural") and not cfg.track.uses_learned_tracking("depth")
+    cfg = reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o", "--learned-tracking"]))
+    assert cfg.track.uses_learned_tracking("mvs")

@@ -101,3 +101,16 @@ def test_bad_matcher_file_is_an_input_error(tmp_path):
     bad.write_bytes(b"not torch")
     with pytest.raises(InputError, match="plane matcher"):
         LearnedMatcher.load(bad)
+
+
+def test_shipped_matcher_loads_and_the_pipeline_uses_it_where_configured():
+    from planarrecon_blender.core.config import ReconConfig
+    from planarrecon_blender.core.pipeline import _default_plane_map
+    from planarrecon_blender.core.track.learned import SHIPPED_MATCHER
+
+    assert SHIPPED_MATCHER.is_file() and SHIPPED_MATCHER.stat().st_size < 1_000_000
+    cfg = ReconConfig()
+    assert isinstance(_default_plane_map(0.04, cfg.track, "neural").matcher, LearnedMatcher)
+    assert _default_plane_map(0.04, cfg.track, "depth").matcher is None
+    cfg.track.learned_tracking = True
+    assert isinstance(_default_plane_map(0.04, cfg.track, "mvs").matcher, LearnedMatcher)

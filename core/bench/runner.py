@@ -85,7 +85,8 @@ def _cm(x):
 
 #: the neural backend's ablation rows (the paper's Table 4): row label -> reconstruct arguments
 NEURAL_ABLATIONS = {"neural w/o plane branch": ["--neural-variant", "no_plane_branch"],
-                    "neural w/o voting branch": ["--neural-variant", "no_voting_branch"]}
+                    "neural w/o voting branch": ["--neural-variant", "no_voting_branch"],
+                    "neural w/o learned tracking": ["--no-learned-tracking"]}
 
 
 def reconstruct_row(scene: Path, out_root: Path, backend: str, device: str, extra: list[str],

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
     parser.add_argument("--ablations", action="store_true",
                         help="with the neural backend, also the paper's ablation rows (without the plane branch, "
-                             "without the voting branch)")
+                             "without the voting branch, without learned tracking)")
     parser.add_argument("--no-peers", action="store_true", help="skip the Open3D peers")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--long-frames", type=int, default=0, metavar="N",

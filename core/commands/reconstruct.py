@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
     parser.add_argument("--neural-variant", default="full", choices=["full", "no_plane_branch", "no_voting_branch"],
                         help="neural backend only: the full model or one of the paper's clustering ablations")
+    parser.add_argument("--learned-tracking", action=argparse.BooleanOptionalAction, default=None,
+                        help="match fragment planes to the map with the learned tracker (attention + Sinkhorn) "
+                             "instead of the geometric gates (default: on for neural, off for depth and mvs)")
     parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="read only the first N frames")
     parser.add_argument("--voxel-size", type=float, default=None, metavar="M", help="finest voxel size, metres (0.04)")
     parser.add_argument("--max-depth", type=float, default=None, metavar="M",
@@ -60,6 +63,8 @@ def config_from_args(args: argparse.Namespace):
 
     cfg = ReconConfig(geometry=args.geometry, device=args.device, max_frames=args.max_frames,
                       neural_variant=getattr(args, "neural_variant", "full"))
+    if getattr(args, "learned_tracking", None) is not None:
+        cfg.track.learned_tracking = bool(args.learned_tracking)
     if args.voxel_size is not None:
         if not args.voxel_size > 0:
             raise SystemExit("planarrecon reconstruct: --voxel-size must be positive")

@@ -7,6 +7,7 @@ Every scene (a ``planarrecon synth`` folder) is reconstructed with each geometry
 geometric tracker; each fragment's matching problem is labelled with the scene's ground truth.
 The matcher trains on the problems of --scenes; --val-scenes are scored against the geometric
 rule (precision / recall of the joins). --cache keeps the labelled problems per scene and backend.
+A scene written ``DIR@depth`` (or ``@mvs``) uses only that backend.
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ def _problems(scenes: list[str], backends: list[str], cache, log) -> list:
     from ..track.learned_train import collect_problems
 
     out = []
-    for scene in scenes:
-        for g in backends:
+    for entry in scenes:
+        scene, _, only = entry.partition("@")
+        for g in ([only] if only else backends):
             path = None if cache is None else Path(cache) / f"{Path(scene).name}_{g}.pkl"
             if path is not None and path.exists():
                 with open(path, "rb") as fh:
