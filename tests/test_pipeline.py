@@ -425,7 +425,7 @@ def stand_in_command(monkeypatch):
     from planarrecon_blender.core.io import open as open_module
 
     monkeypatch.setattr(pipeline, "_default_detector", lambda: axis_detector)
-    monkeypatch.setattr(pipeline, "_default_plane_map", lambda voxel_size_m, track_config: DictMap())
+    monkeypatch.setattr(pipeline, "_default_plane_map", lambda voxel_size_m, track_config, backend="depth": DictMap())
     holder = {}
     monkeypatch.setattr(open_module, "open_sequence", lambda path, **kw: holder["seq"])
     return holder
