@@ -114,3 +114,25 @@ def test_shipped_matcher_loads_and_the_pipeline_uses_it_where_configured():
     assert _default_plane_map(0.04, cfg.track, "depth").matcher is None
     cfg.track.learned_tracking = True
     assert isinstance(_default_plane_map(0.04, cfg.track, "mvs").matcher, LearnedMatcher)
+
+
+def test_train_tracker_command_labels_a_synth_room_and_writes_weights(tmp_path, capsys):
+    import json
+
+    from planarrecon_blender.core.cli import main
+    from planarrecon_blender.core.synth.generate import SynthOptions, synthesize
+
+    scene = tmp_path / "room"
+    synthesize(scene, SynthOptions(seed=2, frames=60, width=160, height=120, engine="preview"), log=lambda _m: None)
+    out, cache = tmp_path / "m.pt", tmp_path / "cache"
+    rc = main(["train-tracker", "--scenes", f"{scene}@depth", "--val-scenes", f"{scene}@depth", "--out", str(out),
+               "--cache", str(cache), "--steps", "50"])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    for split in ("train", "val"):
+        for rule in ("learned", "geometric"):
+            r = report[split][rule]
+            assert r["decisions"] > 0 and 0.0 <= r["precision"] <= 1.0 and 0.0 <= r["recall"] <= 1.0
+    assert report["train"]["geometric"]["precision"] > 0.5          # the labels agree with a working tracker
+    assert sorted(p.name for p in cache.iterdir()) == ["room_depth.pkl"]   # '@depth': no mvs run
+    assert isinstance(LearnedMatcher.load(out), LearnedMatcher)
