@@ -193,9 +193,12 @@ def _default_plane_map(voxel_size_m: float, track_config: Any, backend: str = "d
 
     plane_map = PlaneMap(voxel_size_m, track_config)
     if track_config.uses_learned_tracking(backend):
-        from .track.learned import LearnedMatcher
+        from .track.learned import SHIPPED_MATCHER, LearnedMatcher
 
-        plane_map.matcher = LearnedMatcher.load()
+        # the backend's default falls back to the geometric rule in a build without the weights;
+        # an explicit request for learned tracking does not
+        if track_config.learned_tracking or SHIPPED_MATCHER.is_file():
+            plane_map.matcher = LearnedMatcher.load()
     return plane_map
 
 

@@ -136,3 +136,17 @@ def test_train_tracker_command_labels_a_synth_room_and_writes_weights(tmp_path, 
     assert report["train"]["geometric"]["precision"] > 0.5          # the labels agree with a working tracker
     assert sorted(p.name for p in cache.iterdir()) == ["room_depth.pkl"]   # '@depth': no mvs run
     assert isinstance(LearnedMatcher.load(out), LearnedMatcher)
+
+
+def test_without_shipped_weights_neural_falls_back_to_the_geometric_rule(monkeypatch, tmp_path):
+    from planarrecon_blender.core.config import ReconConfig
+    from planarrecon_blender.core.errors import InputError
+    from planarrecon_blender.core.pipeline import _default_plane_map
+    from planarrecon_blender.core.track import learned
+
+    monkeypatch.setattr(learned, "SHIPPED_MATCHER", tmp_path / "none.pt")
+    cfg = ReconConfig()
+    assert _default_plane_map(0.04, cfg.track, "neural").matcher is None      # default: the rule
+    cfg.track.learned_tracking = True
+    with pytest.raises(InputError, match="plane matcher"):                    # asked for: an error
+        _default_plane_map(0.04, cfg.track, "neural")
