@@ -9,12 +9,7 @@ from planarrecon_blender.core.neural.cluster import (MeanShiftConfig, cluster_vo
                                                      mean_shift)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def blobs(centres, n, sigma, seed=0):

@@ -11,13 +11,7 @@ from planarrecon_blender.core.neural.model import (N_LEVELS, ModelConfig, Planar
                                                    decode_voxels, prepare_input)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Unit tests of the network run on one thread (much faster than two on a busy machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_config(**kw) -> ModelConfig:

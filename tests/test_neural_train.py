@@ -19,12 +19,7 @@ from tests.scenes import MemorySequence, orbit_poses, room_scene
 from tests.test_neural_model import tiny_config, tiny_fragment
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -16,12 +16,7 @@ from tests.test_detect import VOXEL, room_cloud
 from tests.test_track import face_of_plane, room_fragments
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_sinkhorn_gives_every_real_plane_unit_mass():
