@@ -193,11 +193,11 @@ def planes_from_voxels(plane_points: torch.Tensor, normals: torch.Tensor, distan
     w_np = probs.cpu().numpy().astype(np.float64)
     n_l, d_l = fit_cluster_planes(pts_np, n_np, labels, w_np)
     if distances_m is None:                                             # distance to the cluster's plane
-        lab0 = np.maximum(labels, 0)
-        dist_np = np.where(labels >= 0, (pts_np * n_l[lab0]).sum(1) + d_l[lab0], np.inf) if len(n_l) \
-            else np.full(len(labels), np.inf)
-        pts_np = np.where(np.isfinite(dist_np)[:, None], pts_np - np.nan_to_num(dist_np, posinf=0.0)[:, None] * n_l[lab0]
-                          if len(n_l) else pts_np, pts_np)
+        dist_np = np.full(len(labels), np.inf)
+        on = labels >= 0
+        n_on = n_l[labels[on]]
+        dist_np[on] = (pts_np[on] * n_on).sum(1) + d_l[labels[on]]
+        pts_np[on] -= dist_np[on, None] * n_on
         surface = np.abs(dist_np) <= 0.5 * np.sqrt(3) * voxel_m
     else:
         surface = (distances_m.abs() <= 0.5 * np.sqrt(3) * voxel_m).cpu().numpy()
