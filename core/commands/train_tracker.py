@@ -30,6 +30,7 @@ def _problems(scenes: list[str], backends: list[str], cache, log) -> list:
     import pickle
     from pathlib import Path
 
+    from ..io.atomic import write_bytes_atomic
     from ..track.learned_train import collect_problems
 
     out = []
@@ -43,11 +44,7 @@ def _problems(scenes: list[str], backends: list[str], cache, log) -> list:
             else:
                 probs = collect_problems(scene, g, log=log)
                 if path is not None:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_name(path.name + ".tmp")
-                    with open(tmp, "wb") as fh:
-                        pickle.dump(probs, fh)
-                    tmp.replace(path)
+                    write_bytes_atomic(path, pickle.dumps(probs))
             out.extend(probs)
     return out
 

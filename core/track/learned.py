@@ -178,10 +178,8 @@ class LearnedMatcher:
     @torch.no_grad()
     def assign(self, inp: MatchInputs) -> tuple[np.ndarray, np.ndarray]:
         p, c = inp.overlap_voxels.shape
-        column = np.full(p, -1, np.int64)
-        primary = np.zeros(p, bool)
         if p == 0 or c == 0:
-            return column, primary
+            return np.full(p, -1, np.int64), np.zeros(p, bool)
         logp, scores = self.model.log_assignment(*tensors(inp))
         return decide(logp, scores, self.model.dustbin, self.match_probability)
 
@@ -211,13 +209,12 @@ def decide(logp: torch.Tensor, scores: torch.Tensor, dustbin: torch.Tensor,
 def save_matcher(path: str | Path, model: PlaneMatcher, info: dict | None = None,
                  match_probability: float = 0.2) -> Path:
     """Write the matcher's weights (config, state dict, threshold, info) atomically."""
-    import os
+    import io
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    from ..io.atomic import write_bytes_atomic
+
+    buf = io.BytesIO()
     torch.save({"format": "planarrecon-plane-matcher", "config": {"width": model.width,
                 "heads": model.self_attn.num_heads, "sinkhorn_iterations": model.sinkhorn_iterations},
-                "state_dict": model.state_dict(), "match_probability": match_probability, "info": info or {}}, tmp)
-    os.replace(tmp, path)
-    return path
+                "state_dict": model.state_dict(), "match_probability": match_probability, "info": info or {}}, buf)
+    return write_bytes_atomic(path, buf.getvalue())

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .learned import MatchInputs, PlaneMatcher, log_sinkhorn, tensors
+from .learned import MatchInputs, PlaneMatcher, decide, tensors
 from .matching import assign
 
 #: support points farther than this from every GT sample get no id, metres
@@ -162,31 +162,28 @@ def train_matcher(problems: list[Problem], steps: int = 3000, seed: int = 0, lr:
     return model.eval()
 
 
-@torch.no_grad()
-def match_accuracy(decide: Callable[[Problem], np.ndarray], problems: list[Problem]) -> dict:
-    """Pair decisions against ground truth over problems: ``decide(problem) -> column (P,)``.
+def match_accuracy(decisions: Callable[[Problem], np.ndarray], problems: list[Problem]) -> dict:
+    """Pair decisions against ground truth over problems: ``decisions(problem) -> column (P,)``.
     A fragment plane's decision is right when it joins a candidate of its GT id, or joins none
     when no candidate has its id. Returns precision and recall of the joins, and accuracy."""
     tp = fp = fn = right = total = 0
     for pr in problems:
-        col = decide(pr)
+        col = decisions(pr)
         has = pr.same.any(1)
-        for i, j in enumerate(col.tolist()):
-            total += 1
-            if j >= 0:
-                ok = bool(pr.same[i, j])
-                tp += ok
-                fp += not ok
-                right += ok
-            else:
-                fn += bool(has[i])
-                right += not has[i]
+        joined = col >= 0
+        ok = np.zeros(len(col), bool)
+        ok[joined] = pr.same[np.nonzero(joined)[0], col[joined]]
+        tp += int(ok.sum())
+        fp += int((joined & ~ok).sum())
+        fn += int((~joined & has).sum())
+        right += int(ok.sum() + (~joined & ~has).sum())
+        total += len(col)
     return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1), "accuracy": right / max(total, 1),
             "decisions": total}
 
 
 def learned_decisions(model: PlaneMatcher, match_probability: float = 0.2) -> Callable[[Problem], np.ndarray]:
-    from .learned import decide
+    """``decisions`` for ``match_accuracy``: the columns the matcher ``model`` chooses."""
 
     def run(pr: Problem) -> np.ndarray:
         with torch.no_grad():
