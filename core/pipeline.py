@@ -29,7 +29,7 @@ import numpy as np
 from .config import ReconConfig
 from .errors import InputError, PlanarReconError
 from .geometry.fragments import FragmentBounds, fragment_bounds
-from .geometry.keyframes import KeyframeSelector
+from .geometry.keyframes import KeyframeSelector, sequence_keyframe_thresholds
 from .geometry.surface import surface_points
 from .geometry.tsdf import DepthView, SparseVolume, integrate_tsdf
 from .io.frames import Frame, FrameSequence
@@ -240,6 +240,8 @@ class Reconstructor:
 
     def _reset(self, sequence: FrameSequence | None) -> None:
         self.keyframe_indices: list[int] = []
+        #: the keyframe rule of the run, in words ("every photo", "moved 0.1 m or turned 15 deg")
+        self.keyframe_rule = ""
         self.warnings: list[str] = []
         self.stage_ms = {s: 0.0 for s in STAGES}
         #: per fragment: keyframes, milliseconds per stage and in total, map size after it
@@ -287,6 +289,7 @@ class Reconstructor:
             "stages_ms": dict(self.stage_ms),
             "per_keyframe_ms": per_kf,
             "keyframes": nk,
+            "keyframe_rule": self.keyframe_rule,
             "fragments": self.n_fragments,
             "per_fragment": [dict(f) for f in self.fragment_timings],
             "frames_read": self.frames_done,
@@ -325,7 +328,14 @@ class Reconstructor:
             raise InputError("the sequence has no frames with a valid pose",
                              getattr(sequence, "scene_dir", sequence.name))
         poses = np.asarray(sequence.poses, dtype=np.float64)
-        selector = KeyframeSelector(cfg.keyframe_translation_m, cfg.keyframe_rotation_deg)
+        translation_m, rotation_deg = sequence_keyframe_thresholds(sequence, cfg.keyframe_mode,
+                                                                   cfg.keyframe_translation_m, cfg.keyframe_rotation_deg)
+        selector = KeyframeSelector(translation_m, rotation_deg)
+        if (translation_m, rotation_deg) == (0.0, 0.0):
+            self.keyframe_rule = "every photo" if getattr(sequence, "still_photos", False) else "every frame"
+        else:
+            self.keyframe_rule = f"moved {translation_m:g} m or turned {rotation_deg:g} deg"
+        logger.info("keyframes: %s", self.keyframe_rule)
         self._t_start = time.perf_counter()
         if self.backend == "mvs" and cfg.room_wall_direction:
             t0 = time.perf_counter()
@@ -365,7 +375,7 @@ class Reconstructor:
                 yield update
             if len(self.keyframe_indices) == 1:
                 self._warn("the camera never moved more than "
-                           f"{cfg.keyframe_translation_m:g} m or turned more than {cfg.keyframe_rotation_deg:g} deg: "
+                           f"{translation_m:g} m or turned more than {rotation_deg:g} deg: "
                            "a single keyframe was used")
             self.complete = True
         finally:

@@ -19,7 +19,7 @@ from pathlib import Path
 import bpy
 
 from . import blender_objects as bo
-from .engine import EngineUnavailable, EngineWithScaleSettings, load_engine, select_keyframes
+from .engine import EngineUnavailable, EngineWithScaleSettings, load_engine, sequence_keyframes
 from .reconstruct import SceneApplier, produce
 
 GEOMETRIES = ("auto", "depth", "mvs", "neural")
@@ -85,7 +85,8 @@ def reconstruct_into_scene(scene: bpy.types.Scene, path: str, config, engine, cr
     applier = SceneApplier(scene, path, config)
     if create_cameras:
         sequence = engine.open_sequence(path)
-        keys = select_keyframes(sequence.poses, config.keyframe_translation_m, config.keyframe_rotation_deg)
+        keys = sequence_keyframes(sequence, config.keyframe_mode, config.keyframe_translation_m,
+                                  config.keyframe_rotation_deg)
         bo.create_keyframe_cameras(scene, sequence, keys)
 
     def apply(message):

@@ -45,8 +45,7 @@ def load_reader():
 
 
 def load_engine() -> SimpleNamespace:
-    """The engine's entry points: open_sequence, Reconstructor, build_plane_meshes, bake_textures,
-    select_keyframes."""
+    """The engine's entry points: open_sequence, Reconstructor, build_plane_meshes, bake_textures."""
     _prepare_path()
     try:
         from ..core.io.open import open_sequence
@@ -59,14 +58,15 @@ def load_engine() -> SimpleNamespace:
                            build_plane_meshes=build_plane_meshes, bake_textures=bake_textures)
 
 
-def select_keyframes(poses, translation_m: float, rotation_deg: float) -> list[int]:
-    """The engine's keyframe rule (core.geometry.keyframes) on (N, 4, 4) camera-to-world poses."""
+def sequence_keyframes(sequence, mode: str, translation_m: float, rotation_deg: float) -> list[int]:
+    """The engine's keyframe rule (core.geometry.keyframes) on a sequence: the keyframe ``mode``
+    (auto | motion | all) with the motion rule's thresholds (metres, degrees)."""
     _prepare_path()
     try:
-        from ..core.geometry.keyframes import select_keyframes as select
+        from ..core.geometry.keyframes import select_keyframes, sequence_keyframe_thresholds
     except ModuleNotFoundError as exc:
         raise _explain(exc) from exc
-    return select(poses, translation_m, rotation_deg)
+    return select_keyframes(sequence.poses, *sequence_keyframe_thresholds(sequence, mode, translation_m, rotation_deg))
 
 
 _preload_lock = threading.Lock()

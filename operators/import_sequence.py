@@ -13,10 +13,10 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 
 from . import blender_objects as bo
-from .engine import EngineUnavailable, load_reader, preload_engine_async, select_keyframes, with_scale_settings
+from .engine import EngineUnavailable, load_reader, preload_engine_async, sequence_keyframes, with_scale_settings
 
 
-def import_sequence(context, path: str, create_cameras: bool, open_sequence=None, keyframe_selector=None):
+def import_sequence(context, path: str, create_cameras: bool, open_sequence=None):
     """Open ``path``, store it in ``context.scene.planarrecon`` (when registered), add keyframe cameras.
 
     Returns (sequence, keyframe indices or [], cameras collection or None). Raises the reader's
@@ -25,18 +25,19 @@ def import_sequence(context, path: str, create_cameras: bool, open_sequence=None
     settings = getattr(scene, "planarrecon", None)
     open_sequence = with_scale_settings(open_sequence or load_reader(), settings)
     sequence = open_sequence(path)
-    translation_m, rotation_deg = 0.1, 15.0
+    mode, translation_m, rotation_deg = "auto", 0.1, 15.0
     if settings is not None:
         settings.sequence_path = path
         settings.sequence_name = sequence.name
         settings.frame_count = len(sequence)
         settings.skipped_frames = len(sequence.skipped_invalid_pose)
         settings.has_depth = bool(sequence.has_depth)
+        mode = settings.keyframe_mode.lower()
         translation_m, rotation_deg = settings.keyframe_translation_m, settings.keyframe_rotation_deg
     keyframes: list[int] = []
     collection = None
     if create_cameras:
-        keyframes = (keyframe_selector or select_keyframes)(sequence.poses, translation_m, rotation_deg)
+        keyframes = sequence_keyframes(sequence, mode, translation_m, rotation_deg)
         collection = bo.create_keyframe_cameras(scene, sequence, keyframes)
         collection["sequence_path"] = path
     return sequence, keyframes, collection

@@ -81,6 +81,7 @@ class PLANARRECON_PT_settings(bpy.types.Panel):
         layout.prop(settings, "geometry")
         layout.prop(settings, "device")
         col = layout.column(align=True, heading="Keyframes")
+        col.prop(settings, "keyframe_mode", text="")
         col.prop(settings, "keyframe_translation_m", text="Distance")
         col.prop(settings, "keyframe_rotation_deg", text="Angle")
         layout.prop(settings, "voxel_size_m")

@@ -21,6 +21,11 @@ GEOMETRY_ITEMS = (
     ("MVS", "Multi-View Stereo", "Plane-sweep stereo depth from the RGB keyframes, then TSDF fusion"),
     ("NEURAL", "Neural", "The PlanarRecon network (needs PyTorch)"),
 )
+KEYFRAME_MODE_ITEMS = (
+    ("AUTO", "Auto", "Every photo of a set of still photos (COLMAP, transforms.json), the motion rule for videos"),
+    ("MOTION", "Motion", "A keyframe after the camera moved the keyframe distance or turned the keyframe angle"),
+    ("ALL", "All Frames", "Every frame is a keyframe"),
+)
 DEVICE_ITEMS = (
     ("CPU", "CPU", "Run the engine on the CPU"),
     ("CUDA", "CUDA", "Run the engine on an NVIDIA GPU (needs a CUDA build of PyTorch)"),
@@ -40,6 +45,8 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
     geometry: EnumProperty(name="Geometry", items=GEOMETRY_ITEMS, default="AUTO",
                            description="How the fragment geometry is reconstructed")
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="CPU")
+    keyframe_mode: EnumProperty(name="Keyframes", items=KEYFRAME_MODE_ITEMS, default=_RECON.keyframe_mode.upper(),
+                                description="Which frames become keyframes")
     keyframe_translation_m: FloatProperty(
         name="Keyframe Distance", subtype="DISTANCE", unit="LENGTH", min=0.0, soft_max=1.0,
         default=_RECON.keyframe_translation_m,
@@ -97,6 +104,7 @@ def recon_config_from_settings(settings, geometry: str | None = None, device: st
         ReconConfig(),
         geometry=(geometry or settings.geometry).lower(),
         device=(device or settings.device).lower(),
+        keyframe_mode=str(getattr(settings, "keyframe_mode", "AUTO")).lower(),
         keyframe_translation_m=float(settings.keyframe_translation_m),
         keyframe_rotation_deg=float(settings.keyframe_rotation_deg),
         voxel_size_m=float(settings.voxel_size_m),

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from planarrecon_blender.core.geometry.fragments import fragment_bounds, frustum_points_world
-from planarrecon_blender.core.geometry.keyframes import (KeyframeSelector, group_fragments, optical_axis_angle_deg,
-                                                          select_keyframes)
+from planarrecon_blender.core.geometry.keyframes import (KeyframeSelector, group_fragments, keyframe_thresholds,
+                                                          optical_axis_angle_deg, select_keyframes)
 
 
 def pose(t=(0, 0, 0), yaw_deg=0.0, roll_deg=0.0):
@@ -64,6 +64,18 @@ def test_incremental_selector_matches_batch_and_skips_invalid_poses():
     assert sel.keyframe_indices == batch == [i for i, f in enumerate(flags) if f]
     assert batch[0] == 1 and 17 not in batch and 50 not in batch
     assert 20 < len(batch) < 200
+
+
+def test_keyframe_modes():
+    assert keyframe_thresholds("auto", 0.1, 15.0, still_photos=False) == (0.1, 15.0)
+    assert keyframe_thresholds("auto", 0.1, 15.0, still_photos=True) == (0.0, 0.0)
+    assert keyframe_thresholds("motion", 0.2, 10.0, still_photos=True) == (0.2, 10.0)
+    assert keyframe_thresholds("all", 0.1, 15.0, still_photos=False) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="keyframe mode"):
+        keyframe_thresholds("every", 0.1, 15.0, still_photos=False)
+    # the (0, 0) rule keeps every frame that moved or turned at all, and drops exact repeats
+    poses = np.stack([pose((0.001 * i, 0, 0)) for i in range(5)] + [pose((0.004, 0, 0))])
+    assert select_keyframes(poses, *keyframe_thresholds("all", 0.1, 15.0, False)) == [0, 1, 2, 3, 4]
 
 
 def test_static_camera_gives_one_keyframe():

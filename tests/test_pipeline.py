@@ -267,6 +267,27 @@ def test_camera_that_never_moves_gives_one_keyframe_still_processed():
     assert find_plane(rec.result.planes, (-1, 0, 0), ROOM[0]) is not None  # the wall it looks at
 
 
+def test_still_photos_make_every_frame_a_keyframe():
+    """keyframe_mode auto: every photo of a set of still photos, the motion rule for a video;
+    "motion" and "all" force one rule whatever the sequence."""
+    motion = stand_in()
+    list(motion.run(room_sequence(45, poses=orbit_poses(90)[:45])))
+    video_keys = motion.result.keyframe_indices
+    assert 10 <= len(video_keys) < 30 and motion.result.timings["keyframe_rule"] == "moved 0.1 m or turned 15 deg"
+    photos = room_sequence(45, poses=orbit_poses(90)[:45])
+    photos.still_photos = True
+    rec = stand_in()
+    updates = list(rec.run(photos))
+    assert rec.result.keyframe_indices == list(range(45)) and len(updates) == 5
+    assert rec.result.timings["keyframe_rule"] == "every photo"
+    rec = stand_in(ReconConfig(geometry="depth", keyframe_mode="motion"))
+    list(rec.run(photos))
+    assert rec.result.keyframe_indices == video_keys
+    rec = stand_in(ReconConfig(geometry="depth", keyframe_mode="all"))
+    list(rec.run(room_sequence(45, poses=orbit_poses(90)[:45])))
+    assert rec.result.keyframe_indices == list(range(45)) and rec.result.timings["keyframe_rule"] == "every frame"
+
+
 def test_max_frames_limits_the_read():
     rec = stand_in(ReconConfig(geometry="depth", max_frames=7))
     ups = list(rec.run(room_sequence(30)))

@@ -491,6 +491,7 @@ def test_transforms_json_roundtrip(tmp_path, reference):
     root = write_transforms(tmp_path / "ns", order=list(range(N))[::-1])  # listed out of order
     seq = open_transforms_sequence(root, estimate_up=False)
     assert seq.format == "transforms.json" and seq.metric_scale == "metric" and not seq.warnings
+    assert seq.still_photos  # a small set of frames without timestamps: still photos (every one a keyframe)
     assert seq.frame_names == [f"frame_{i:03d}" for i in range(N)]
     assert np.allclose(seq.poses, scene()[0], atol=POSE_TOL)
     assert_same_frames(seq, reference)
@@ -524,7 +525,7 @@ def test_colmap_roundtrip_text_and_binary(tmp_path, reference):
     for binary in (True, False):
         root = write_colmap(tmp_path / f"colmap_{binary}", binary=binary)
         seq = quiet(open_colmap_sequence, root, estimate_up=False, scale=1.0)
-        assert seq.format == "colmap" and seq.metric_scale == "user"
+        assert seq.format == "colmap" and seq.metric_scale == "user" and seq.still_photos
         assert seq.frame_names == [f"{i:04d}" for i in range(N)]
         assert seq.report["points3D"] == N * 60
         assert not seq.has_depth
@@ -533,6 +534,15 @@ def test_colmap_roundtrip_text_and_binary(tmp_path, reference):
             assert np.allclose(a.K_color, b.K_color)
             assert np.array_equal(a.color, b.color)
         assert detect_layout(root).name == "colmap" and detect_layout(root / "sparse" / "0").name == "colmap"
+
+
+def test_photo_set_size():
+    """COLMAP models and transforms.json files of up to PHOTO_SET_MAX_FRAMES frames are still photos;
+    larger ones are most likely a video's frames."""
+    from planarrecon_blender.core.io.convert import PHOTO_SET_MAX_FRAMES, is_photo_set
+
+    assert is_photo_set(35) and is_photo_set(PHOTO_SET_MAX_FRAMES)
+    assert not is_photo_set(PHOTO_SET_MAX_FRAMES + 1) and not is_photo_set(0)
 
 
 def test_colmap_scale_warning_user_scale_and_depth_scale(tmp_path, reference):
@@ -652,7 +662,7 @@ def test_transforms_json_distortion_and_resized_frames(tmp_path):
 def test_stray_roundtrip(tmp_path, reference):
     root = write_stray(tmp_path / "stray")
     seq = open_stray_sequence(root)
-    assert seq.format == "stray" and seq.metric_scale == "metric"
+    assert seq.format == "stray" and seq.metric_scale == "metric" and not seq.still_photos  # a video
     assert seq.frame_names == [f"{i:06d}" for i in range(N)]
     assert np.allclose(seq.world_from_input, ZUP_FROM_YUP)
     f3, r3 = seq.frame(3), reference.frame(3)
@@ -791,7 +801,8 @@ def test_same_planes_as_reference_layout(tmp_path, reference):
         from planarrecon_blender.core.pipeline import Reconstructor
 
         def planes(seq):
-            rec = Reconstructor(ReconConfig(geometry="depth", voxel_size_m=0.08))
+            # the motion keyframe rule for all: transforms.json frames count as still photos otherwise
+            rec = Reconstructor(ReconConfig(geometry="depth", voxel_size_m=0.08, keyframe_mode="motion"))
             for _ in rec.run(seq):
                 pass
             return rec.result.planes
@@ -825,6 +836,7 @@ def test_open_sequence_options_and_world_change(tmp_path):
     other = seq.with_world_from_input(T)
     assert np.allclose(other.poses, apply_world_from_input(T, seq.input_poses))
     assert np.allclose(other.frame(2).pose, other.poses[2]) and np.allclose(seq.poses, scene()[0], atol=POSE_TOL)
+    assert other.still_photos and seq.still_photos
     with pytest.raises(ValueError):
         seq.with_world_from_input(np.diag([1.0, 2.0, 1.0, 1.0]))
 

@@ -168,7 +168,8 @@ def test_estimated_scale_is_the_same_from_both_files():
 def test_reconstruction_walls_floor_and_furniture_top(tmp_path):
     """RGB only (the mvs backend) at the estimated scale: walls vertical and at right angles to
     each other, the floor the lowest horizontal plane, about the assumed camera height below the
-    cameras, and a furniture top (the bed or the desk here) between the floor and the cameras."""
+    cameras, a furniture top (the bed or the desk here) between the floor and the cameras, and a top
+    at desk height."""
     from planarrecon_blender.core.config import ReconConfig
     from planarrecon_blender.core.io.export import build_meshes
     from planarrecon_blender.core.pipeline import Reconstructor
@@ -197,3 +198,9 @@ def test_reconstruction_walls_floor_and_furniture_top(tmp_path):
     assert 1.2 < camera_z - heights[floor] < 1.8  # the 1.5 m prior, give or take the floor's fit
     above = heights[flats] - heights[floor]
     assert ((above > 0.3) & (above < 1.1)).any(), above
+    # every photo is a keyframe (a set of still photos): the desk top (0.66 m at the 1.5 m prior) appears
+    assert len(reconstructor.result.keyframe_indices) == len(seq) == 35
+    # (a small piece: its normal is within 6 deg of vertical rather than 3)
+    tops = np.flatnonzero(tilt < 6)
+    desk = heights[tops] - heights[floor]
+    assert ((desk > 0.55) & (desk < 0.9)).any(), desk

@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--voxel-size", type=float, default=None, metavar="M", help="finest voxel size, metres (0.04)")
     parser.add_argument("--max-depth", type=float, default=None, metavar="M",
                         help="depth range of the fragment volume, metres (default 5.0 with depth, 6.0 for mvs, 3.0 for neural)")
+    parser.add_argument("--keyframes", default="auto", choices=["auto", "motion", "all"],
+                        help="which frames become keyframes: motion = after moving --keyframe-translation or turning "
+                             "--keyframe-rotation; all = every frame; auto (default) = every photo of a set of still "
+                             "photos (a COLMAP model or transforms.json of up to 200 images), else motion")
     parser.add_argument("--keyframe-translation", type=float, default=None, metavar="M",
                         help="keyframe after moving this far, metres (0.1)")
     parser.add_argument("--keyframe-rotation", type=float, default=None, metavar="DEG",
@@ -62,7 +66,8 @@ def config_from_args(args: argparse.Namespace):
     from ..config import ReconConfig
 
     cfg = ReconConfig(geometry=args.geometry, device=args.device, max_frames=args.max_frames,
-                      neural_variant=getattr(args, "neural_variant", "full"))
+                      neural_variant=getattr(args, "neural_variant", "full"),
+                      keyframe_mode=getattr(args, "keyframes", "auto"))
     if getattr(args, "learned_tracking", None) is not None:
         cfg.track.learned_tracking = bool(args.learned_tracking)
     if args.voxel_size is not None:
@@ -103,7 +108,7 @@ def summary_lines(result, paths: dict) -> list[str]:
     label_text = ", ".join(f"{k} {v}" for k, v in sorted(labels.items())) or "none"
     state = "cancelled" if result.cancelled else ("complete" if result.complete else "interrupted")
     lines = [
-        f"{len(result.planes)} planes ({label_text}); {t['keyframes']} keyframes in {t['fragments']} fragments "
+        f"{len(result.planes)} planes ({label_text}); {t['keyframes']} keyframes ({t.get('keyframe_rule') or '?'}) in {t['fragments']} fragments "
         f"from {t['frames_read']}/{t['frames_total']} frames ({state}); geometry: {result.backend}",
         f"time {t['total_ms'] / 1000:.1f} s; per keyframe {per['total']:.0f} ms (load {per['load']:.0f}, "
         f"geometry {per['geometry']:.0f}, detect {per['detect']:.0f}, track {per['track']:.0f})",

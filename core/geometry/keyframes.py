@@ -5,6 +5,11 @@ metres, or its optical (camera z) axis turned more than ``rotation_deg`` degrees
 relative to the last keyframe. The first frame with a finite pose is always a
 keyframe. Poses are 4x4 camera-to-world (OpenCV camera axes), metres.
 
+Which rule applies is the keyframe mode: "motion" is the rule above, "all" makes every frame
+with a finite pose a keyframe, and "auto" (the default) is "all" for a set of still photos (a
+reader sets ``sequence.still_photos``: each photo was taken on purpose, and a small set has no
+frames to spare) and "motion" for everything else (a video's frames are mostly redundant).
+
 Fragments are groups of ``fragment_keyframes`` consecutive keyframes that do not
 overlap; the last, shorter group is kept too (nothing is dropped).
 """
@@ -62,6 +67,28 @@ class KeyframeSelector:
             self._last_pose = pose.copy()
             self.keyframe_indices.append(int(frame_index))
         return is_key
+
+
+KEYFRAME_MODES = ("auto", "motion", "all")
+
+
+def keyframe_thresholds(mode: str, translation_m: float, rotation_deg: float,
+                        still_photos: bool) -> tuple[float, float]:
+    """(translation_m, rotation_deg) of the rule the keyframe ``mode`` picks for a sequence.
+
+    "all" (and "auto" on still photos) gives (0, 0): every frame whose camera moved or turned at
+    all, so only exact repeats of the last keyframe's pose are left out.
+    """
+    if mode not in KEYFRAME_MODES:
+        raise ValueError(f"keyframe mode must be one of {', '.join(KEYFRAME_MODES)}, got {mode!r}")
+    if mode == "all" or (mode == "auto" and still_photos):
+        return 0.0, 0.0
+    return float(translation_m), float(rotation_deg)
+
+
+def sequence_keyframe_thresholds(sequence, mode: str, translation_m: float, rotation_deg: float) -> tuple[float, float]:
+    """``keyframe_thresholds`` for a frame sequence (``still_photos`` is False where a sequence lacks it)."""
+    return keyframe_thresholds(mode, translation_m, rotation_deg, bool(getattr(sequence, "still_photos", False)))
 
 
 def select_keyframes(poses_c2w: np.ndarray, translation_m: float = 0.1, rotation_deg: float = 15.0) -> list[int]:

@@ -38,6 +38,7 @@ from .convert import (
     CaptureSequence,
     Distortion,
     check_intrinsics,
+    is_photo_set,
     check_pose,
     decode_depth_bytes,
     finish_sequence,
@@ -638,5 +639,6 @@ def open_colmap_sequence(
         unscaled_warning=unscaled_warning,
     )
     seq.color_paths = [color_paths[j] for j in seq.source_index]
+    seq.still_photos = is_photo_set(len(seq))
     seq.image_names = [names[j] for j in seq.source_index]
     return seq

@@ -784,6 +784,7 @@ class CaptureSequence:
         color_size_of: Callable[[int], tuple[int, int]] | None = None,
         timestamps: np.ndarray | None = None,
         metric_scale: str = "",
+        still_photos: bool = False,
     ):
         self.name = name
         self.scene_dir = scene_dir
@@ -807,6 +808,9 @@ class CaptureSequence:
         self.timestamps = None if timestamps is None else np.asarray(timestamps, dtype=np.float64)
         #: where the metric scale came from: "metric" (the format is in metres), "user", "depth", or "" (unknown)
         self.metric_scale = metric_scale
+        #: the frames are a set of still photos (a COLMAP model, a transforms.json of photos), not a video:
+        #: every photo counts as a keyframe under the "auto" keyframe rule (core/geometry/keyframes.py)
+        self.still_photos = bool(still_photos)
         self._poses = apply_world_from_input(self.world_from_input, self.input_poses)
         self._color_size_of = color_size_of
         self._color_size: tuple[int, int] | None = None
@@ -878,6 +882,7 @@ class CaptureSequence:
             up_info=dict(self.up_info) if up_info is None else up_info, skipped=self.skipped,
             skipped_invalid_pose=self.skipped_invalid_pose, warnings_list=self.warnings, report=dict(self.report),
             color_size_of=self._color_size_of, timestamps=self.timestamps, metric_scale=self.metric_scale,
+            still_photos=self.still_photos,
         )
         out._color_size = self._color_size
         return out
@@ -976,6 +981,17 @@ def emit_warnings(messages: list[str], source: str | Path) -> None:
     """Each message as a Python InputWarning (the sequence keeps them in ``warnings`` too)."""
     for message in messages:
         warnings.warn(InputWarning(f"{source}: {message}"), stacklevel=3)
+
+
+#: a COLMAP model or a transforms.json with at most this many frames is taken for a set of still photos
+#: (every photo a keyframe); more frames are most likely a video's, sampled (nerfstudio's ns-process-data
+#: keeps 300 of a video), and go through the motion rule like any video
+PHOTO_SET_MAX_FRAMES = 200
+
+
+def is_photo_set(frame_count: int) -> bool:
+    """True when a photo-based format (COLMAP, transforms.json) with this many frames is a set of still photos."""
+    return 0 < int(frame_count) <= PHOTO_SET_MAX_FRAMES
 
 
 def finish_sequence(

@@ -45,6 +45,7 @@ from .convert import (
     CV_FROM_GL,
     Distortion,
     check_intrinsics,
+    is_photo_set,
     check_pose,
     decode_depth_bytes,
     finish_sequence,
@@ -350,6 +351,7 @@ def open_transforms_sequence(
         extra_skipped={"duplicate_listed": duplicates} if duplicates else None,
     )
     seq.color_paths = [color_paths[j] for j in seq.source_index]
+    seq.still_photos = is_photo_set(len(seq))
     return seq
 
 
