@@ -147,17 +147,25 @@ def _depth_views(frames: list[Frame]) -> list[DepthView]:
 
 
 def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
-               room_wall_yaw_deg: float | None = None, room_planes: tuple = ()) -> list[DepthView]:
-    """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution."""
+               room_wall_yaw_deg: float | None = None, room_planes: tuple = (),
+               previous: list = ()) -> tuple[list[DepthView], list]:
+    """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution, and the
+    last keyframes with their depth as StereoViews for the next fragment's stereo (``previous`` are the
+    ones this fragment was lent)."""
     try:
-        from .geometry.mvs import MvsConfig, estimate_depth_maps
+        from .geometry.mvs import MvsConfig, StereoView, estimate_depth_maps
     except ImportError as exc:
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
+    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes)
     depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames],
                                  [f.pose for f in frames], device=device, max_depth_m=max_depth_m,
-                                 config=MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes))
-    return [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
-            for d, f in zip(depths, frames)]
+                                 config=config, previous=previous)
+    views = [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
+             for d, f in zip(depths, frames)]
+    keep = max(0, int(config.previous_keyframes))
+    lend = [StereoView(f.color, np.asarray(f.K_color, np.float64), np.asarray(f.pose, np.float64), v.depth_m)
+            for f, v in zip(frames[len(frames) - keep:], views[len(views) - keep:])] if keep else []
+    return views, lend
 
 
 def room_wall_yaw_deg(sequence: FrameSequence, n_frames: int, max_frames: int) -> float | None:
@@ -242,6 +250,8 @@ class Reconstructor:
         self.keyframe_indices: list[int] = []
         #: the keyframe rule of the run, in words ("every photo", "moved 0.1 m or turned 15 deg")
         self.keyframe_rule = ""
+        #: mvs: the previous fragment's last keyframes with their depth, stereo neighbours of the next fragment
+        self._lent_views: list = []
         self.warnings: list[str] = []
         self.stage_ms = {s: 0.0 for s in STAGES}
         #: per fragment: keyframes, milliseconds per stage and in total, map size after it
@@ -425,7 +435,8 @@ class Reconstructor:
         elif self.backend == "depth":
             views = _depth_views(frames)
         else:
-            views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg, self._room_planes())
+            views, self._lent_views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg,
+                                                 self._room_planes(), self._lent_views)
         if neural_planes is not None:
             pass
         elif views:

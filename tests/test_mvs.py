@@ -9,7 +9,7 @@ import torch
 from planarrecon_blender.core.errors import InputError
 from planarrecon_blender.core.geometry import mvs
 from planarrecon_blender.core.geometry import mvs_sweep as sweep
-from planarrecon_blender.core.geometry.mvs import MvsConfig, estimate_depth_maps, run_mvs
+from planarrecon_blender.core.geometry.mvs import MvsConfig, StereoView, estimate_depth_maps, run_mvs
 from tests.scenes import intrinsics, look_at, render, room_scene
 
 WIDTH, HEIGHT = 320, 240  # input size; the stereo works at 160x120 internally
@@ -70,6 +70,26 @@ def test_textured_room_depth_is_dense_and_accurate(textured_room):
     assert np.mean(rel < 0.02) > 0.9
     assert np.mean(rel < 0.05) > 0.98
     assert np.all([(d > 0).mean() > 0.3 for d in res.depth_maps])  # every keyframe, not only the middle
+
+
+@pytest.mark.slow
+def test_keyframes_lent_by_the_previous_fragment_give_a_turn_on_the_spot_depth(textured_room):
+    """A fragment that only turns where the previous one ended has no baseline of its own; the previous
+    fragment's last keyframes (with their depth) are its stereo neighbours."""
+    quads, poses, K, res = textured_room["quads"], textured_room["poses"], textured_room["K"], textured_room["result"]
+    centre = poses[-1][:3, 3]
+    turn = [look_at(centre, np.array([2.2 + 0.6 + 0.25 * a, 3.0, 0.0])) for a in (-1.0, 0.0, 1.0)]
+    colors, gt, _, _ = render_keyframes(quads, turn)
+    alone = run_mvs(colors, [K] * 3, turn)
+    assert not any(d.any() for d in alone.depth_maps)
+    lent = [StereoView(textured_room["colors"][i], K, poses[i], res.depth_maps[i]) for i in (2, 3, 4)]
+    helped = run_mvs(colors, [K] * 3, turn, previous=lent)
+    assert all(nb and min(nb) >= 3 for nb in helped.neighbours)  # matched against lent keyframes 2 and 3
+    valid, rel = depth_errors(helped.depth_maps, gt)
+    # measured: 68% valid, median 0.58%, 99.8% within 5%
+    assert valid > 0.5 and np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.97, (valid, np.median(rel))
+    assert not any(d.any() for d in run_mvs(colors, [K] * 3, turn, previous=lent,
+                                            config=MvsConfig(previous_keyframes=0)).depth_maps)
 
 
 @pytest.mark.slow

@@ -195,15 +195,19 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
     calls, seen = [], []
     monkeypatch.setattr(pipeline, "room_wall_yaw_deg", lambda seq, n, k: calls.append((n, k)) or 12.5)
     real = pipeline._mvs_views
-    rooms = []
-    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None, room=(): seen.append(yaw) or
-                        rooms.append(room) or real(frames, dev, depth, yaw, room))
+    rooms, lent = [], []
+    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None, room=(), previous=():
+                        seen.append(yaw) or rooms.append(room) or lent.append(list(previous)) or
+                        real(frames, dev, depth, yaw, room, previous))
     poses = orbit_poses(60, radius=0.3)[:6]
     seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
-    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3))
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all"))
     list(rec.run(seq))
     assert calls == [(6, 48)] and rec.room_wall_yaw_deg == 12.5 and set(seen) == {12.5}
     assert rooms[0] == ()       # the map's walls, floors and ceilings so far: none before the first fragment
+    # the stereo of fragment 2 may also match against the last keyframes of fragment 1, with their depth
+    assert lent[0] == [] and [v.pose_c2w.tolist() for v in lent[1]] == [p.tolist() for p in poses[:3]]
+    assert all(v.depth_m.shape == (120, 160) and v.color.shape == (120, 160, 3) for v in lent[1])
     calls.clear(), seen.clear()
     rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, room_wall_direction=False))
     list(rec.run(seq))

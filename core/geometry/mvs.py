@@ -80,6 +80,10 @@ class MvsConfig:
     #: pipeline from the map: candidates of the fragment's layout (core/geometry/mvs_layout.py) besides its
     #: own fills, so a wall the fragment sees too little of to fill is still where the map has it
     room_planes: tuple = ()
+    #: a keyframe with no stereo neighbour in its own fragment (it turned on the spot) may match against
+    #: the last this many keyframes of the previous fragment (``previous=``, with the depth maps computed
+    #: for them there); 0 = the fragment's own keyframes only
+    previous_keyframes: int = 3
     #: ZNCC window side, pixels at the working resolution (odd)
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
@@ -108,12 +112,25 @@ class MvsConfig:
 
 
 @dataclass
+class StereoView:
+    """A keyframe of an earlier fragment lent to a fragment's stereo as a neighbour (never a reference):
+    HxWx3 uint8 RGB, 3x3 intrinsics (pixels), 4x4 camera-to-world pose, and the float32 HxW depth
+    (metres along camera z, 0 = invalid) that the stereo gave it in its own fragment."""
+
+    color: np.ndarray
+    K: np.ndarray
+    pose_c2w: np.ndarray
+    depth_m: np.ndarray
+
+
+@dataclass
 class MvsResult:
     """Depth maps plus what the stereo decided on the way (for diagnostics and benchmarks)."""
 
     #: one float32 (H, W) depth map per keyframe at the input resolution, metres, 0 = invalid
     depth_maps: list[np.ndarray]
-    #: per keyframe, the indices of the keyframes it was matched against
+    #: per keyframe, the indices of the keyframes it was matched against (n, n + 1, ... for the lent
+    #: keyframes of the previous fragment, n = the fragment's keyframes)
     neighbours: list[list[int]]
     #: yaw of the dominant wall normal (vertical sweeps, planar fill), degrees (None = unknown, not swept)
     wall_yaw_deg: float | None
@@ -128,14 +145,18 @@ class MvsResult:
 
 def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
                         device: str = "cpu", max_depth_m: float = 3.0,
-                        config: MvsConfig | None = None) -> list[np.ndarray]:
+                        config: MvsConfig | None = None, previous: list[StereoView] = ()) -> list[np.ndarray]:
     """Per-keyframe depth from plane-sweep stereo against the other keyframes of the fragment.
 
     colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
     poses: 4x4 camera-to-world (OpenCV axes, z-up world, metres). Returns one float32 HxW depth map per
     keyframe (metres along camera z, 0 = invalid or filtered). A keyframe without a usable neighbour
-    (a single keyframe, no baseline, a non-finite pose) gets an all-zero map."""
-    return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config).depth_maps
+    (a single keyframe, no baseline, a non-finite pose) gets an all-zero map. ``previous``: keyframes of
+    the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
+    keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
+    fragment)."""
+    return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
+                   previous=previous).depth_maps
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -464,20 +485,22 @@ def upsample_depth(depth_hw: torch.Tensor, height: int, width: int, rel_tol: flo
 
 
 def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *, device: str = "cpu",
-            max_depth_m: float = 3.0, config: MvsConfig | None = None) -> MvsResult:
+            max_depth_m: float = 3.0, config: MvsConfig | None = None,
+            previous: list[StereoView] = ()) -> MvsResult:
     """estimate_depth_maps plus diagnostics (neighbours, wall yaw, per-stage timings)."""
     cfg = config or MvsConfig()
     threads_before = torch.get_num_threads()
     if cfg.torch_threads is not None and str(device).startswith("cpu"):
         torch.set_num_threads(max(1, int(cfg.torch_threads)))
     try:
-        return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg)
+        return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg, previous=previous)
     finally:
         if torch.get_num_threads() != threads_before:
             torch.set_num_threads(threads_before)
 
 
-def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig) -> MvsResult:
+def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
+             previous: list[StereoView] = ()) -> MvsResult:
     t_start = time.perf_counter()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
@@ -486,14 +509,26 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         return MvsResult([], [], None, False, {})
     if not (max_depth_m > cfg.min_depth_m):
         raise InputError(f"mvs: max_depth_m ({max_depth_m}) must exceed min_depth_m ({cfg.min_depth_m})")
-    Ks_in = [np.asarray(K, np.float64) for K in Ks]
-    poses_in = [np.asarray(T, np.float64) for T in poses]
+    # lent keyframes of the previous fragment follow the fragment's own (indices n, n + 1, ...): neighbours only
+    lent = [v for v in list(previous)[-cfg.previous_keyframes:] if cfg.previous_keyframes > 0
+            and np.asarray(v.color).shape[:2] == (H0, W0) and np.asarray(v.depth_m).shape[:2] == (H0, W0)]
+    colors = list(colors) + [v.color for v in lent]
+    Ks_in = [np.asarray(K, np.float64) for K in Ks] + [np.asarray(v.K, np.float64) for v in lent]
+    poses_in = [np.asarray(T, np.float64) for T in poses] + [np.asarray(v.pose_c2w, np.float64) for v in lent]
+    n_all = len(colors)
     h, w = _working_size(H0, W0, cfg.working_width_px)
     scale = np.diag([w / W0, h / H0, 1.0])
     Ks_w = [scale @ K for K in Ks_in]
-    neighbours = select_neighbours(Ks_w, poses_in, (h, w), max_depth_m, cfg)
+    neighbours = select_neighbours(Ks_w[:n], poses_in[:n], (h, w), max_depth_m, cfg)
+    if lent and not all(neighbours):
+        # a keyframe without a neighbour of its own fragment (it turned on the spot) matches lent ones too
+        with_lent = select_neighbours(Ks_w, poses_in, (h, w), max_depth_m, cfg)
+        neighbours = [nb if nb else with_lent[r] for r, nb in enumerate(neighbours)]
+    neighbours += [[] for _ in lent]
+    lent_depth = {n + j: cv2.resize(np.asarray(v.depth_m, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+                  for j, v in enumerate(lent)}
     if not any(neighbours):
-        return MvsResult(zeros, neighbours, None, False, {"total": time.perf_counter() - t_start})
+        return MvsResult(zeros, neighbours[:n], None, False, {"total": time.perf_counter() - t_start})
 
     dev = torch.device(device)
     dt = torch.float32
@@ -573,9 +608,11 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
 
     # filtering
     t0 = time.perf_counter()
-    raw = [torch.zeros(h * w, device=dev, dtype=dt) for _ in range(n)]
+    raw = [torch.zeros(h * w, device=dev, dtype=dt) for _ in range(n_all)]
     for r in refs:
         raw[r] = _photometric_filter(best[r], std[r], cfg, min_d, max_d)
+    for i, d in lent_depth.items():
+        raw[i] = torch.from_numpy(d.reshape(-1)).to(device=dev, dtype=dt)
     consistent = geometric_consistency(raw, Kt, Tt, rays, neighbours, h, w, cfg.consistency_rel_tol,
                                        cfg.min_consistent_views)
     sparse = {r: _remove_small_regions(consistent[r].reshape(h, w).cpu().numpy(), cfg.min_region_px)
@@ -589,7 +626,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if cfg.planar_fill.enabled:
         dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
                                          yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
-                                         cfg.planar_fill, cfg.room_planes)
+                                         cfg.planar_fill, cfg.room_planes, lent_depth)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
@@ -599,7 +636,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         d = torch.from_numpy(dense[r]).to(dev)
         out.append(upsample_depth(d, H0, W0).cpu().numpy().astype(np.float32))
     timings["total"] = time.perf_counter() - t_start
-    return MvsResult(out, neighbours, yaw_deg, yaw_estimated, timings, fill_stats)
+    return MvsResult(out, neighbours[:n], yaw_deg, yaw_estimated, timings, fill_stats)
 
 
 def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
@@ -614,13 +651,15 @@ def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
 def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[int]], refs: list[int],
                  Ks_w: list[np.ndarray], poses: list[np.ndarray], rays: list[torch.Tensor],
                  yaw_deg: float | None, yaw_trusted: bool, h: int, w: int, min_d: float, max_d: float,
-                 cfg: PlanarFillConfig, room_planes: tuple = ()) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+                 cfg: PlanarFillConfig, room_planes: tuple = (),
+                 lent_depth: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
     propagated across shared edges, then the fragment's room-bounding planes (core/geometry/mvs_layout.py)
     in what is left; each fill checked against the stereo neighbours (photometric, free space of their
-    stereo depth), then against their filled maps."""
+    stereo depth), then against their filled maps. ``lent_depth``: the depth of neighbours lent by the
+    previous fragment (the maps it gave them), by index."""
     used = sorted({i for r in refs for i in [r, *neighbours[r]]})
     rgb = {i: cv2.resize(np.ascontiguousarray(colors[i]), (w, h), interpolation=cv2.INTER_AREA)
            if colors[i].shape[:2] != (h, w) else np.ascontiguousarray(colors[i]) for i in used}
@@ -629,8 +668,10 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
     zeros = np.zeros((h, w), np.float32)
     up_w = np.array([0.0, 0.0, 1.0])
 
+    lent_depth = lent_depth or {}
+
     def views_of(r: int, depths: dict[int, np.ndarray]) -> list[NeighbourView]:
-        return [NeighbourView(rgb_f[s], depths.get(s, zeros), Ks_w[s], np.linalg.inv(poses[s]) @ poses[r],
+        return [NeighbourView(rgb_f[s], depths.get(s, lent_depth.get(s, zeros)), Ks_w[s], np.linalg.inv(poses[s]) @ poses[r],
                               np.ones(3, np.float32)) for s in neighbours[r]]
 
     fills, stats, labels, views = {}, {}, {}, {}
