@@ -156,15 +156,21 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
         from .geometry.mvs import MvsConfig, StereoView, estimate_depth_maps
     except ImportError as exc:
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
-    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes)
-    depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames],
-                                 [f.pose for f in frames], device=device, max_depth_m=max_depth_m,
-                                 config=config, previous=previous)
-    views = [DepthView(np.asarray(d, np.float32), np.asarray(f.K_color, np.float64), f.pose)
-             for d, f in zip(depths, frames)]
+    from .io.scannet import scale_intrinsics
+
+    # the stereo works at 160 px; its depth maps come back at most 640 px wide for the TSDF (a 4K or
+    # 12 MP photo costs what a 640 px one does, and the 4 cm voxels need no more)
+    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes, output_width_px=640)
+    depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
+                                 device=device, max_depth_m=max_depth_m, config=config, previous=previous)
+    views = []
+    for d, f in zip(depths, frames):
+        h, w = f.color.shape[:2]
+        K = scale_intrinsics(np.asarray(f.K_color, np.float64), (w, h), (d.shape[1], d.shape[0]))
+        views.append(DepthView(np.asarray(d, np.float32), K, f.pose))
     keep = max(0, int(config.previous_keyframes))
     lend = [StereoView(f.color, np.asarray(f.K_color, np.float64), np.asarray(f.pose, np.float64), v.depth_m)
-            for f, v in zip(frames[len(frames) - keep:], views[len(views) - keep:])] if keep else []
+            for f, v in list(zip(frames, views))[len(frames) - keep:]] if keep else []
     return views, lend
 
 

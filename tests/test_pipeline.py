@@ -214,6 +214,27 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
     assert calls == [] and rec.room_wall_yaw_deg is None and set(seen) == {None}
 
 
+def test_mvs_depth_of_wide_photos_is_fused_at_640_px():
+    """The stereo works at 160 px; a wide photo's depth comes back 640 px wide with its intrinsics
+    scaled (K . X still lands on the same pixel), so a 4K photo costs the TSDF what a 640 px one does."""
+    from planarrecon_blender.core import pipeline
+
+    poses = orbit_poses(60, radius=0.3)[:3]
+    seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 1280, 960, with_depth=False)
+    frames = [seq.frame(i) for i in range(3)]
+    views, lend = pipeline._mvs_views(frames, "cpu", 5.0)
+    assert [v.depth_m.shape for v in views] == [(480, 640)] * 3 and any((v.depth_m > 0).any() for v in views)
+    X = np.array([2.0, 1.0, 3.0])
+    for v, f in zip(views, frames):
+        u_full, u_small = f.K_color @ X, v.K @ X
+        assert np.allclose(u_small[:2] / u_small[2], 0.5 * u_full[:2] / u_full[2])
+    # the lent keyframes keep their full-size colour for the next fragment's stereo
+    assert [sv.color.shape for sv in lend] == [(960, 1280, 3)] * 3 and lend[0].depth_m.shape == (480, 640)
+    small = MemorySequence(room_scene(seed=0, size=ROOM), poses, 320, 240, with_depth=False)
+    assert [v.depth_m.shape for v in pipeline._mvs_views([small.frame(i) for i in range(3)], "cpu", 5.0)[0]] \
+        == [(240, 320)] * 3  # narrower input: its own size
+
+
 class HoleySequence(MemorySequence):
     """Depth is all invalid on the frames listed in ``blank``."""
 

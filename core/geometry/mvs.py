@@ -46,6 +46,9 @@ class MvsConfig:
 
     #: width of the internal working images, pixels (height keeps the aspect ratio); 0 = input size
     working_width_px: int = 160
+    #: the depth maps come back at most this wide (height in proportion; intrinsics scale with the size,
+    #: core/io/scannet.scale_intrinsics); 0 = the input size
+    output_width_px: int = 0
     #: nearest depth hypothesis, metres (the farthest is the caller's max_depth_m)
     min_depth_m: float = 0.3
     #: most neighbouring keyframes matched against each reference
@@ -114,8 +117,9 @@ class MvsConfig:
 @dataclass
 class StereoView:
     """A keyframe of an earlier fragment lent to a fragment's stereo as a neighbour (never a reference):
-    HxWx3 uint8 RGB, 3x3 intrinsics (pixels), 4x4 camera-to-world pose, and the float32 HxW depth
-    (metres along camera z, 0 = invalid) that the stereo gave it in its own fragment."""
+    HxWx3 uint8 RGB (the fragment's size), 3x3 intrinsics of it (pixels), 4x4 camera-to-world pose, and
+    the float32 depth (metres along camera z, 0 = invalid; any size of the same aspect) that the stereo
+    gave it in its own fragment."""
 
     color: np.ndarray
     K: np.ndarray
@@ -127,7 +131,8 @@ class StereoView:
 class MvsResult:
     """Depth maps plus what the stereo decided on the way (for diagnostics and benchmarks)."""
 
-    #: one float32 (H, W) depth map per keyframe at the input resolution, metres, 0 = invalid
+    #: one float32 (H, W) depth map per keyframe at the input resolution (at most output_width_px wide),
+    #: metres, 0 = invalid
     depth_maps: list[np.ndarray]
     #: per keyframe, the indices of the keyframes it was matched against (n, n + 1, ... for the lent
     #: keyframes of the previous fragment, n = the fragment's keyframes)
@@ -150,7 +155,7 @@ def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
 
     colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
     poses: 4x4 camera-to-world (OpenCV axes, z-up world, metres). Returns one float32 HxW depth map per
-    keyframe (metres along camera z, 0 = invalid or filtered). A keyframe without a usable neighbour
+    keyframe (metres along camera z, 0 = invalid or filtered; at most ``config.output_width_px`` wide). A keyframe without a usable neighbour
     (a single keyframe, no baseline, a non-finite pose) gets an all-zero map. ``previous``: keyframes of
     the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
     keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
@@ -504,14 +509,15 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     t_start = time.perf_counter()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
-    zeros = [np.zeros((H0, W0), np.float32) for _ in range(n)]
+    Ho, Wo = _working_size(H0, W0, cfg.output_width_px)
+    zeros = [np.zeros((Ho, Wo), np.float32) for _ in range(n)]
     if n == 0:
         return MvsResult([], [], None, False, {})
     if not (max_depth_m > cfg.min_depth_m):
         raise InputError(f"mvs: max_depth_m ({max_depth_m}) must exceed min_depth_m ({cfg.min_depth_m})")
     # lent keyframes of the previous fragment follow the fragment's own (indices n, n + 1, ...): neighbours only
     lent = [v for v in list(previous)[-cfg.previous_keyframes:] if cfg.previous_keyframes > 0
-            and np.asarray(v.color).shape[:2] == (H0, W0) and np.asarray(v.depth_m).shape[:2] == (H0, W0)]
+            and np.asarray(v.color).shape[:2] == (H0, W0) and np.asarray(v.depth_m).ndim == 2]
     colors = list(colors) + [v.color for v in lent]
     Ks_in = [np.asarray(K, np.float64) for K in Ks] + [np.asarray(v.K, np.float64) for v in lent]
     poses_in = [np.asarray(T, np.float64) for T in poses] + [np.asarray(v.pose_c2w, np.float64) for v in lent]
@@ -634,7 +640,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             out.append(zeros[r])
             continue
         d = torch.from_numpy(dense[r]).to(dev)
-        out.append(upsample_depth(d, H0, W0).cpu().numpy().astype(np.float32))
+        out.append(upsample_depth(d, Ho, Wo).cpu().numpy().astype(np.float32))
     timings["total"] = time.perf_counter() - t_start
     return MvsResult(out, neighbours[:n], yaw_deg, yaw_estimated, timings, fill_stats)
 
