@@ -30,6 +30,7 @@ from .config import ReconConfig
 from .errors import InputError, PlanarReconError
 from .geometry.fragments import FragmentBounds, fragment_bounds
 from .geometry.keyframes import KeyframeSelector, sequence_keyframe_thresholds
+from .geometry.mvs_lines import sequence_wall_yaw_deg as room_wall_yaw_deg
 from .geometry.surface import surface_points
 from .geometry.tsdf import DepthView, SparseVolume, integrate_tsdf
 from .io.frames import Frame, FrameSequence
@@ -172,28 +173,6 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
     lend = [StereoView(f.color, np.asarray(f.K_color, np.float64), np.asarray(f.pose, np.float64), v.depth_m)
             for f, v in list(zip(frames, views))[len(frames) - keep:]] if keep else []
     return views, lend
-
-
-def room_wall_yaw_deg(sequence: FrameSequence, n_frames: int, max_frames: int) -> float | None:
-    """The room's dominant wall direction (yaw of a wall normal about world z, degrees in [0, 90)) from the
-    horizontal line segments of up to ``max_frames`` frames spread evenly over the first ``n_frames``
-    (core.geometry.mvs_lines); None when they show no clear direction. One frame is held at a time;
-    frames that fail to load are skipped here (the main loop reports them)."""
-    from .geometry.mvs_lines import dominant_yaw, horizontal_line_yaws
-
-    if n_frames <= 0 or max_frames <= 0:
-        return None
-    yaws, weights = [], []
-    for i in np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(int)):
-        try:
-            f = sequence.frame(int(i))
-        except PlanarReconError:
-            continue
-        if np.all(np.isfinite(f.pose)):
-            y, w = horizontal_line_yaws(f.color, np.asarray(f.K_color, float), np.asarray(f.pose, float))
-            yaws.append(y)
-            weights.append(w)
-    return dominant_yaw(yaws, weights)[0]
 
 
 def _default_detector() -> Callable:

@@ -598,6 +598,61 @@ def test_colmap_up_refined_by_points(tmp_path):
     assert seq.up_info["applied"] is True and seq.up_info["angle_to_z_deg"] > 20  # the model's z was 30 deg off
 
 
+def test_room_frame_turn_and_origin():
+    """Walls along x / y, the first camera looking nearest +y, the floor below it at the origin."""
+    from scipy.spatial.transform import Rotation
+
+    from planarrecon_blender.core.io.room_frame import room_frame
+
+    pose = np.eye(4)
+    a = np.radians(100.0)                                 # the camera looks at azimuth 100 deg, level
+    z_axis = np.array([np.cos(a), np.sin(a), 0.0])
+    x_axis = np.array([np.sin(a), -np.cos(a), 0.0])
+    pose[:3, :3] = np.stack([x_axis, np.cross(z_axis, x_axis), z_axis], 1)
+    pose[:3, 3] = [2.0, 3.0, 1.4]
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform([-3, -3, -0.2], [5, 6, -0.2], (500, 3)),   # the floor at z = -0.2
+                             rng.uniform([-3, -3, -0.2], [5, 6, 2.4], (500, 3))])
+    T, info = room_frame(points, pose, wall_yaw_deg=30.0)
+    assert np.allclose(T[:3, :3], Rotation.from_euler("z", -30, degrees=True).as_matrix())
+    moved = T @ pose
+    assert np.allclose(moved[:3, 3], [0.0, 0.0, 1.6], atol=1e-9) and info["walls_aligned"]
+    assert np.degrees(np.arctan2(moved[1, 2], moved[0, 2])) == pytest.approx(70.0)  # nearest +y of 70 / 160 / ...
+    wall = T[:3, :3] @ [np.cos(np.radians(30)), np.sin(np.radians(30)), 0.0]
+    assert np.allclose(wall, [1.0, 0.0, 0.0])
+    T, info = room_frame(None, pose, wall_yaw_deg=None)   # no lines, no points: the camera alone
+    moved = T @ pose
+    assert np.allclose(moved[:3, 2], [0.0, 1.0, 0.0]) and np.allclose(moved[:3, 3], [0.0, 0.0, 1.4])
+    assert info["floor_z_m"] is None and not info["walls_aligned"]
+
+
+def test_colmap_world_goes_into_the_room_frame(tmp_path):
+    """With the up estimate on, a COLMAP world (tilted, turned, shifted, scaled) comes out upright, turned
+    about z and shifted only: relative poses unchanged, the floor (z = 0 in the scene) at z = 0."""
+    from scipy.spatial.transform import Rotation
+
+    T = scale_matrix(0.5)
+    T[:3, :3] = 0.5 * Rotation.from_euler("xyz", [25, -10, 70], degrees=True).as_matrix()
+    T[:3, 3] = [3.0, -1.0, 0.5]
+    root = write_colmap(tmp_path / "c", binary=True, model_from_engine=T, points_per_frame=200)
+    seq = quiet(open_colmap_sequence, root, scale=2.0)
+    info = seq.report["room_frame"]
+    poses = scene()[0]
+    rel_in = np.einsum("ij,njk->nik", invert_rigid(poses[0]), poses)
+    rel_out = np.einsum("ij,njk->nik", invert_rigid(seq.poses[0]), seq.poses)
+    assert np.allclose(rel_in, rel_out, atol=1e-6)
+    M = seq.poses[0] @ invert_rigid(poses[0])            # scene world -> room frame: a turn about z + shift
+    assert np.allclose(M[:3, 2], [0, 0, 1], atol=1e-3) and abs(M[2, 3]) < 0.03 and info["floor_z_m"] is not None
+    assert np.allclose(seq.poses[0][:2, 3], 0.0, atol=1e-9)
+    turn = np.degrees(np.arctan2(M[1, 0], M[0, 0]))
+    if info["walls_aligned"]:                             # the scene's walls run along its x / y axes
+        assert min(turn % 90, 90 - turn % 90) < 1.0, turn
+    else:
+        assert np.allclose(seq.poses[0][:2, 2] / np.linalg.norm(seq.poses[0][:2, 2]), [0, 1], atol=1e-6)
+    plain = quiet(open_colmap_sequence, root, scale=2.0, estimate_up=False)
+    assert "room_frame" not in plain.report                # --no-upright keeps the model's world
+
+
 def test_colmap_distortion_undistorted(tmp_path):
     """OPENCV and OPENCV_FISHEYE cameras: the reader's undistorted image matches the pinhole render."""
     poses, K, colors, depths = scene()

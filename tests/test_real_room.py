@@ -163,6 +163,11 @@ def test_estimated_scale_is_the_same_from_both_files():
         info = seq.report["scale_estimate"]
         # a room of plausible height (the floor and ceiling from the sparse points' extent)
         assert 1.8 < info["room_height_m"] < 3.5, info
+    # and both land in the same room frame (walls along x / y from the photos' lines, the floor below
+    # the first camera at the origin): the same poses, to rounding
+    assert c.report["room_frame"]["walls_aligned"] and t.report["room_frame"]["walls_aligned"]
+    assert np.abs(c.poses - t.poses).max() < 1e-6
+    assert np.allclose(c.poses[0][:2, 3], 0.0) and 1.2 < c.poses[0][2, 3] < 1.8
 
 
 def test_reconstruction_walls_floor_and_furniture_top(tmp_path):
@@ -188,12 +193,16 @@ def test_reconstruction_walls_floor_and_furniture_top(tmp_path):
     walls = np.flatnonzero((tilt > 87) & (areas > 1.0))
     flats = np.flatnonzero(tilt < 3)
     assert len(walls) >= 2 and len(flats) >= 2, (tilt, areas)
+    for i in walls:  # the room frame puts the walls along the world axes (within the lines' precision)
+        azimuth = np.degrees(np.arctan2(normals[i, 1], normals[i, 0])) % 90
+        assert min(azimuth, 90 - azimuth) < 2.0, azimuth
     for i in walls:
         for j in walls:
             angle = angle_between_deg(normals[i], normals[j])
             assert min(angle, abs(angle - 90), abs(angle - 180)) < 3.0, (i, j, angle)
     assert any(abs(angle_between_deg(normals[i], normals[j]) - 90) < 3.0 for i in walls for j in walls)
     floor = flats[np.argmin(heights[flats])]
+    assert abs(heights[floor]) < 0.1  # the origin is on the floor
     camera_z = float(np.median(seq.poses[:, 2, 3]))
     assert 1.2 < camera_z - heights[floor] < 1.8  # the 1.5 m prior, give or take the floor's fit
     above = heights[flats] - heights[floor]

@@ -101,3 +101,51 @@ def dominant_yaw(yaws: list[np.ndarray], weights: list[np.ndarray], *, min_peak_
     if ratio < min_peak_ratio or wt[near].sum() < min_weight_px:
         return None, ratio
     return float((peak + 0.5 + np.average(diff[near], weights=wt[near])) % 90.0), ratio
+
+
+def sequence_line_yaws(sequence, n_frames: int, max_frames: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """``horizontal_line_yaws`` of up to ``max_frames`` frames of a FrameSequence spread evenly over its
+    first ``n_frames``: (yaws per frame, weights per frame). One frame is held at a time; frames that
+    fail to load are skipped here (whoever reads them for real reports them)."""
+    from ..errors import PlanarReconError
+
+    yaws, weights = [], []
+    if n_frames <= 0 or max_frames <= 0:
+        return yaws, weights
+    for i in np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(int)):
+        try:
+            f = sequence.frame(int(i))
+        except PlanarReconError:
+            continue
+        if np.all(np.isfinite(f.pose)):
+            y, w = horizontal_line_yaws(f.color, np.asarray(f.K_color, float), np.asarray(f.pose, float))
+            yaws.append(y)
+            weights.append(w)
+    return yaws, weights
+
+
+def sequence_wall_yaw_deg(sequence, n_frames: int, max_frames: int) -> float | None:
+    """The room's dominant wall direction (yaw of a wall normal about world z, degrees in [0, 90)) from the
+    horizontal line segments of up to ``max_frames`` frames of a FrameSequence spread evenly over its first
+    ``n_frames`` (``sequence_line_yaws``); None when they show no clear direction."""
+    return dominant_yaw(*sequence_line_yaws(sequence, n_frames, max_frames))[0]
+
+
+def refine_yaw_mean_shift(yaws: list[np.ndarray], weights: list[np.ndarray], start_deg: float,
+                          window_deg: float = 3.0, iterations: int = 50) -> float:
+    """The yaw mode (degrees, [0, 90)) nearest ``start_deg``: the weighted mean of the yaws within
+    ``window_deg`` of the estimate (circularly, modulo 90), repeated until it stops moving. Unlike
+    ``dominant_yaw``'s one-bin refinement it does not depend on where the histogram bins fall, so the
+    same lines in a world turned about z give the same mode turned by the same angle."""
+    yaw, wt = np.concatenate(yaws), np.concatenate(weights)
+    est = float(start_deg)
+    for _ in range(iterations):
+        d = (yaw - est + 45.0) % 90.0 - 45.0
+        near = np.abs(d) <= window_deg
+        if wt[near].sum() <= 0:
+            break
+        step = float((d[near] * wt[near]).sum() / wt[near].sum())
+        est = (est + step) % 90.0
+        if abs(step) < 1e-10:
+            break
+    return est

@@ -637,6 +637,7 @@ def open_colmap_sequence(
         estimate_scale=bool(unscaled_warning) and estimate_scale,
         camera_height_m=camera_height_m,
         unscaled_warning=unscaled_warning,
+        room_frame=estimate_up,
     )
     seq.color_paths = [color_paths[j] for j in seq.source_index]
     seq.still_photos = is_photo_set(len(seq))

@@ -1021,6 +1021,7 @@ def finish_sequence(
     estimate_scale: bool = False,
     camera_height_m: float | None = None,
     unscaled_warning: str = "",
+    room_frame: bool = False,
 ) -> CaptureSequence:
     """Clean the track, estimate the up axis, and build the CaptureSequence (common tail of the readers).
 
@@ -1031,7 +1032,9 @@ def finish_sequence(
     estimate_scale: the capture has no metric scale (``fixed_world_from_input`` holds none): take
     it from the cameras' height above the floor of ``up_points`` (``metric_scale.py``,
     ``camera_height_m`` metres, default 1.5); when that fails, the units stay metres and
-    ``unscaled_warning`` is added to the warnings.
+    ``unscaled_warning`` is added to the warnings. room_frame: the capture's world means nothing (an SfM
+    model): after the up axis and the scale, turn and shift it into the room frame (``room_frame.py``:
+    walls along x and y, the floor below the first camera at the origin).
     """
     from .metric_scale import DEFAULT_CAMERA_HEIGHT_M, scale_from_camera_height
     from .upright import estimate_world_from_input
@@ -1122,5 +1125,28 @@ def finish_sequence(
         timestamps=None if timestamps is None else np.asarray(timestamps, dtype=np.float64)[keep],
         metric_scale=metric_scale,
     )
+    if room_frame:
+        seq = _in_room_frame(seq, fixed, up_points, metric_poses[keep, :3, 3])
     emit_warnings(warnings_list, source)
     return seq
+
+
+def _in_room_frame(seq: CaptureSequence, fixed: np.ndarray, up_points: np.ndarray | None,
+                   centres_fixed: np.ndarray) -> CaptureSequence:
+    """``seq`` moved into the room frame (``room_frame.py``); the wall direction from the lines of a few
+    of its photos, the floor from ``up_points`` (input world; ``fixed`` maps them to the world the
+    plausibility test of ``centres_fixed`` uses)."""
+    from ..geometry.mvs_lines import dominant_yaw, refine_yaw_mean_shift, sequence_line_yaws
+    from .room_frame import WALL_DIRECTION_FRAMES, room_frame
+
+    wfi = np.asarray(seq.world_from_input)
+    pts = None
+    if up_points is not None and len(up_points):
+        pts = apply_points(wfi @ np.linalg.inv(fixed), plausible_points(apply_points(fixed, up_points), centres_fixed))
+    yaws, weights = sequence_line_yaws(seq, len(seq), WALL_DIRECTION_FRAMES)
+    yaw = dominant_yaw(yaws, weights)[0]
+    if yaw is not None:
+        yaw = refine_yaw_mean_shift(yaws, weights, yaw)
+    T, info = room_frame(pts, seq.poses[0], yaw)
+    seq.report["room_frame"] = info
+    return seq.with_world_from_input(T @ wfi)

@@ -349,6 +349,8 @@ def open_transforms_sequence(
         unscaled_warning=unscaled_warning,
         color_size_of=lambda j: image_size(color_paths[j]),
         extra_skipped={"duplicate_listed": duplicates} if duplicates else None,
+        # an SfM world (no depth) means nothing: the room frame; a capture app's metric world is kept
+        room_frame=estimate_up and metric != "metric",
     )
     seq.color_paths = [color_paths[j] for j in seq.source_index]
     seq.still_photos = is_photo_set(len(seq))
