@@ -216,7 +216,8 @@ def test_panels_and_preferences_draw(ext):
     sub = Drawer()
     panels.PLANARRECON_PT_settings.draw(sub, bpy.context)
     props = {e[1] for e in sub.log if e[0] == "prop"}
-    assert {"geometry", "device", "keyframe_translation_m", "keyframe_rotation_deg", "voxel_size_m", "texel_size_m",
+    assert {"geometry", "device", "keyframe_mode", "keyframe_translation_m", "keyframe_rotation_deg", "voxel_size_m",
+            "texel_size_m",
             "lowpoly_tolerance_m", "create_cameras"} <= props
     prefs = bpy.context.preferences.addons[ext.package].preferences
     pd = Drawer(prefs)
