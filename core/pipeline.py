@@ -7,11 +7,13 @@
 
 Per fragment (``config.fragment_keyframes`` consecutive keyframes; the tail one is shorter):
   geometry  the backend's sparse TSDF volume (depth: fuse the depth maps; mvs: plane-sweep
-            depth from the RGB keyframes, then fuse), clipped to the fragment box, and the
-            surface points on its zero crossing (core.geometry)
+            depth from the RGB keyframes, a keyframe without a partner among them also matched
+            against the previous fragment's last three, then fuse at <= 640 px), clipped to the
+            fragment box, and the surface points on its zero crossing (core.geometry)
   detect    plane instances of the fragment (core.detect.planes.detect_fragment_planes)
   track     matching and fusion into the global plane map (core.track.plane_map.PlaneMap)
-Frames are streamed: poses decide keyframes, and only keyframes are loaded.
+Frames are streamed: poses decide keyframes (every photo of a set of still photos), and only
+keyframes are loaded.
 The work per fragment depends on the fragment, not on how large the map already is
 (apart from the tracker's own matching).
 """
@@ -150,9 +152,9 @@ def _depth_views(frames: list[Frame]) -> list[DepthView]:
 def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
                room_wall_yaw_deg: float | None = None, room_planes: tuple = (),
                previous: list = ()) -> tuple[list[DepthView], list]:
-    """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views in color resolution, and the
-    last keyframes with their depth as StereoViews for the next fragment's stereo (``previous`` are the
-    ones this fragment was lent)."""
+    """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views at most 640 px wide (their
+    intrinsics scaled from the colour's), and the last keyframes with their depth as StereoViews for the
+    next fragment's stereo (``previous`` are the ones this fragment was lent)."""
     try:
         from .geometry.mvs import MvsConfig, StereoView, estimate_depth_maps
     except ImportError as exc:
