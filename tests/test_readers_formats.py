@@ -651,6 +651,10 @@ def test_colmap_world_goes_into_the_room_frame(tmp_path):
         assert np.allclose(seq.poses[0][:2, 2] / np.linalg.norm(seq.poses[0][:2, 2]), [0, 1], atol=1e-6)
     plain = quiet(open_colmap_sequence, root, scale=2.0, estimate_up=False)
     assert "room_frame" not in plain.report                # --no-upright keeps the model's world
+    from planarrecon_blender.core.commands.reconstruct import room_frame_line
+
+    line = room_frame_line(info)
+    assert line.startswith("room frame: ") and "--no-upright" in line and f"{info['turn_deg']:.1f} deg" in line
 
 
 def test_colmap_distortion_undistorted(tmp_path):

@@ -117,6 +117,16 @@ def summary_lines(result, paths: dict) -> list[str]:
     return lines
 
 
+def room_frame_line(info: dict) -> str:
+    """One line on the room frame a reader put an SfM world into (core/io/room_frame.py)."""
+    turn = f"turned {info['turn_deg']:.1f} deg about z"
+    walls = ("walls along x / y" if info.get("walls_aligned")
+             else "no clear wall direction in the photos' lines, the first camera looks along +y")
+    floor = ("the floor below the first camera at the origin" if info.get("floor_z_m") is not None
+             else "the first camera above the origin (no floor in the sparse points)")
+    return f"room frame: {walls} ({turn}), {floor}; --no-upright keeps the capture's world"
+
+
 def surface_npz_bytes(chunks: list[tuple]) -> bytes:
     """surface.npz content from (fragment index, points, normals, weights) chunks: points (N, 3)
     float32 world metres, normals (N, 3), weights (N,), fragment (N,) int32 index of the fragment."""
@@ -212,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(int(args.threads))
     sequence = open_sequence(args.sequence, **reader_options(args))
+    room = getattr(sequence, "report", {}).get("room_frame")
+    if room and not args.quiet:
+        print(room_frame_line(room), file=sys.stderr)
     reconstructor = Reconstructor(cfg)
     total = len(sequence) if cfg.max_frames is None else min(len(sequence), max(0, cfg.max_frames))
     bar = tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
