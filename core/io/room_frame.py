@@ -18,16 +18,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .metric_scale import FLOOR_PERCENTILE
 
 #: photos (spread evenly over the capture) whose line segments give the wall direction
 WALL_DIRECTION_FRAMES = 16
-
-
-def _turn_z(angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def room_frame(points_w: np.ndarray | None, first_pose_c2w: np.ndarray,
@@ -46,7 +42,7 @@ def room_frame(points_w: np.ndarray | None, first_pose_c2w: np.ndarray,
         turn = -math.radians(wall_yaw_deg)                      # walls along x and y ...
         quarter = round((math.pi / 2 - (view_azimuth + turn)) / (math.pi / 2))
         turn += quarter * math.pi / 2                           # ... and the first camera nearest +y
-    R = _turn_z(turn)
+    R = Rotation.from_euler("z", turn).as_matrix()
     centre = R @ pose[:3, 3]
     floor_z = None
     if points_w is not None:
