@@ -155,8 +155,9 @@ def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
 
     colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
     poses: 4x4 camera-to-world (OpenCV axes, z-up world, metres). Returns one float32 HxW depth map per
-    keyframe (metres along camera z, 0 = invalid or filtered; at most ``config.output_width_px`` wide). A keyframe without a usable neighbour
-    (a single keyframe, no baseline, a non-finite pose) gets an all-zero map. ``previous``: keyframes of
+    keyframe (metres along camera z, 0 = invalid or filtered; at most ``config.output_width_px`` wide).
+    A keyframe without a usable neighbour (a single keyframe, no baseline, a non-finite pose) gets an
+    all-zero map. ``previous``: keyframes of
     the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
     keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
     fragment)."""
