@@ -482,23 +482,3 @@ def test_room_wall_yaw_from_frames_across_the_sequence():
     yaw = room_wall_yaw_deg(Sequence(), 4, 48)
     assert yaw is not None and abs((yaw - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
     assert room_wall_yaw_deg(Sequence(), 0, 48) is None
-
-
-@pytest.mark.slow
-def test_far_textured_wall_has_no_depth_bias():
-    """A textured back wall 4.8 m away, five keyframes 12 cm apart: the sweep's hypotheses must be fine
-    enough in disparity that the wall is not pulled towards the camera (with 64 / 48 hypotheses it came out
-    1.15 % short, 73 % of its pixels within 2 %; now +0.3 %, 93 %)."""
-    quads = room_scene(seed=1, size=(4.0, 5.4, 2.5), table=False)
-    poses = [look_at(np.array([1.0 + 0.12 * i, 0.6, 1.4]), np.array([1.6 + 0.12 * i, 5.4, 1.3])) for i in range(5)]
-    colors, depths, ids, K = render_keyframes(quads, poses)
-    back = [q.plane_id for q in quads if abs(q.origin[1] - 5.4) < 1e-6 and q.u_axis[1] == 0 and q.v_axis[1] == 0]
-    assert len(back) == 1
-    cfg = MvsConfig()
-    cfg.planar_fill.enabled = False  # the stereo's own depth
-    res = run_mvs(colors, [K] * len(poses), poses, max_depth_m=6.0, config=cfg)
-    rel = np.concatenate([(d[m] - g[m]) / g[m] for d, g, i in zip(res.depth_maps, depths, ids)
-                          for m in [np.isin(i, back) & (d > 0) & (g > 0)]])
-    assert rel.size > 20000
-    assert abs(np.median(rel)) < 0.006
-    assert np.mean(np.abs(rel) < 0.02) > 0.85

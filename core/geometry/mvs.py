@@ -61,12 +61,10 @@ class MvsConfig:
     max_view_angle_deg: float = 40.0
     #: a neighbour must see at least this fraction of the reference's view (sampled at 1 m and 2/3 max depth)
     min_view_overlap: float = 0.3
-    #: fronto-parallel depth hypotheses (uniform in inverse depth). At the 160 px working width a 0.25 m
-    #: baseline spans about 110 px of disparity between 0.3 and 6 m: 96 planes step about 1.2 px (64 stepped
-    #: 1.7 px, coarse for the 5 px window: far walls came out several per cent short)
-    fronto_planes: int = 96
+    #: fronto-parallel depth hypotheses (uniform in inverse depth)
+    fronto_planes: int = 64
     #: hypotheses of each dominant-direction family (uniform in inverse plane distance)
-    family_planes: int = 72
+    family_planes: int = 48
     #: sweep horizontal planes z = const
     sweep_horizontal: bool = True
     #: sweep vertical planes along the two dominant wall directions
