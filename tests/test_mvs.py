@@ -482,3 +482,73 @@ def test_room_wall_yaw_from_frames_across_the_sequence():
     yaw = room_wall_yaw_deg(Sequence(), 4, 48)
     assert yaw is not None and abs((yaw - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
     assert room_wall_yaw_deg(Sequence(), 0, 48) is None
+
+
+def _layout_keyframe(hole_rgb):
+    """One 80x60 keyframe 1.5 m above the floor z = 0, looking level along +y: stereo depth on the floor
+    in rows 48-59 (floor colour), a uniform region without depth above it (rows 0-47, `hole_rgb`) whose
+    rays below the horizon run on to the floor behind it; one neighbour 5 cm to the side."""
+    from planarrecon_blender.core.geometry.mvs_planar import NeighbourView
+
+    h, w = 60, 80
+    K = np.array([[30.0, 0.0, 40.0], [0.0, 30.0, 30.0], [0.0, 0.0, 1.0]])
+    pose = np.eye(4)
+    pose[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera x, y (down), z -> world x, -z, y
+    pose[:3, 3] = [0.0, 0.0, 1.5]
+    v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(h * w)])
+    depth = np.zeros((h, w), np.float32)
+    depth[48:] = (1.5 / rays[1].reshape(h, w))[48:]  # the floor, where camera y = 1.5 m
+    labels = np.zeros((h, w), np.int32)
+    labels[:48] = 1
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[48:] = (200, 190, 180)
+    rgb[:48] = hole_rgb
+    src_from_ref = np.eye(4)
+    src_from_ref[0, 3] = -0.05
+    view = NeighbourView(rgb.astype(np.float32), np.zeros((h, w), np.float32), K, src_from_ref,
+                         np.ones(3, np.float32))
+    return depth, labels, rgb, rays, [view], pose
+
+
+@pytest.mark.parametrize("colour_test", [True, False])
+def test_layout_floor_does_not_run_on_behind_a_uniform_wall(colour_test):
+    """The floor's layout plane fills a uniform hole of the floor's colour (the floor going on, far away),
+    but not a grey wall standing on it whose rays would meet the floor behind it; without the colour test
+    (layout_max_colour_diff = 0) the wall is wrongly filled with the floor."""
+    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    cfg = PlanarFillConfig() if colour_test else PlanarFillConfig(layout_max_colour_diff=0.0)
+    floor = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    filled = {}
+    for name, colour in (("floor colour", (196, 186, 176)), ("grey wall", (130, 125, 120))):
+        depth, labels, rgb, rays, views, pose = _layout_keyframe(colour)
+        fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, floor, cfg,
+                                min_depth_m=0.3, max_depth_m=6.0)
+        filled[name] = sum(len(f.pixels) for f in fills)
+    assert filled["floor colour"] > 500  # rows 38-47: the floor up to 6 m
+    if colour_test:
+        assert filled["grey wall"] == 0
+    else:
+        assert filled["grey wall"] > 500
+
+
+
+@pytest.mark.slow
+def test_fine_refinement_sharpens_the_depth(textured_room):
+    """The per-pixel refinement on images twice the working size (fine_scale 2) against the sweep's own
+    subpixel fit (fine_scale 1), stereo alone (no planar fill). Measured: within 1 % 0.74 -> 0.85, median
+    0.55 % -> 0.38 %."""
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    colors, poses, K, gt = (textured_room[k] for k in ("colors", "poses", "K", "depths"))
+    stats = {}
+    for scale in (1, 2):
+        cfg = MvsConfig(fine_scale=scale, planar_fill=PlanarFillConfig(enabled=False))
+        res = run_mvs(colors, [K] * len(poses), poses, config=cfg)
+        valid, rel = depth_errors(res.depth_maps, gt)
+        stats[scale] = (valid, np.median(rel), np.mean(rel < 0.01))
+    assert stats[2][1] < 0.85 * stats[1][1]
+    assert stats[2][2] > stats[1][2] + 0.05
+    assert stats[2][0] > 0.95 * stats[1][0]  # no coverage lost

@@ -10,7 +10,9 @@ multiple sweeping directions"):
     pass and the sharpness of the point histograms; else the world axes).
 The matching cost is 1 - ZNCC over a small window (box filters), aggregated over the neighbours as the
 mean of the best k. Per pixel the best hypothesis over all families is refined with a parabola in
-inverse depth; pixels with weak texture, a high cost or an ambiguous cost curve are dropped, and the
+inverse depth; optionally (MvsConfig.fine_scale) also on images twice the working size: the pixel's
+depth moved by +-1, 1/2, 1/4, 1/8 of its sweep step, the best of each three kept, a parabola through
+the last three, the result averaged back onto the working grid. Pixels with weak texture, a high cost or an ambiguous cost curve are dropped, and the
 survivors must agree with the depth maps of their neighbours (multi-view geometric consistency).
 Textureless surfaces therefore come back from the sweep as holes (depth 0), not as wrong depths; the
 piecewise-planar densification (core/geometry/mvs_planar.py, mvs_layout.py) then fills uniform-colour
@@ -37,7 +39,7 @@ from .mvs_planar import (NeighbourView, PlanarFillConfig, apply_fills, colour_ga
                          propose_fills, segment_uniform_regions, snap_fill, wall_yaw_from_normals)
 from .mvs_layout import layout_fills, layout_planes
 from .mvs_lines import wall_yaw_from_lines
-from .mvs_sweep import local_std, pixel_rays, projection_terms, refine_argmin, sweep_costs
+from .mvs_sweep import local_std, parabola_offset, pixel_rays, projection_terms, refine_argmin, sweep_costs
 
 
 @dataclass
@@ -91,6 +93,14 @@ class MvsConfig:
     window_px: int = 5
     #: views aggregated per pixel: the mean of the best k ZNCCs
     best_k_views: int = 2
+    #: refine every pixel's depth at this multiple of the working resolution after the sweeps (1 = off):
+    #: the sweep's minimum, moved by +-1, 1/2, 1/4 ... of its hypothesis step, scored on the finer images.
+    #: 2 makes the depth more precise (a quarter less median error) for about 60 ms per keyframe; off by
+    #: default because the planes of the synthetic rooms gain too little for sure (BENCHMARKS.md)
+    fine_scale: int = 1
+    #: levels of that refinement, and its ZNCC window (pixels at the fine resolution, odd)
+    fine_levels: int = 4
+    fine_window_px: int = 7
     #: hypotheses warped at once (memory / speed trade-off; small chunks stay in the CPU caches)
     chunk_planes: int = 2
     #: torch CPU threads during the call (restored afterwards); None = leave torch's setting. One thread is
@@ -291,6 +301,8 @@ class _Best:
     cost: torch.Tensor
     second: torch.Tensor
     border: torch.Tensor
+    #: inverse-depth step between neighbouring hypotheses of the winning sweep at the pixel, 1/m
+    step_inv: torch.Tensor
 
 
 def _sweep_family(fam: _Family, ref: dict, srcs: dict, cfg: MvsConfig, min_d: float, max_d: float) -> _Best:
@@ -301,8 +313,40 @@ def _sweep_family(fam: _Family, ref: dict, srcs: dict, cfg: MvsConfig, min_d: fl
                         window_px=cfg.window_px, best_k=cfg.best_k_views, chunk=cfg.chunk_planes)
     index, fitted, second, border = refine_argmin(costs)
     P = index.numel()
+    step = (fam.inv_m[-1] - fam.inv_m[0]) / max(1, fam.inv_m.numel() - 1)
     return _Best(_depth_from_index(fam, index.reshape(P)), fitted.reshape(P), second.reshape(P),
-                 border.reshape(P))
+                 border.reshape(P), step * fam.scale.clamp_min(1e-6).expand(P))
+
+
+def _refine_fine(inv0: torch.Tensor, step_inv: torch.Tensor, ref_gray: torch.Tensor, srcs: dict, cfg: MvsConfig,
+                 min_d: float, max_d: float) -> torch.Tensor:
+    """Per-pixel refinement of inverse depth (P,) (1/m) at the fine resolution: each level evaluates the
+    pixel's depth moved by +-h steps of its sweep (step_inv (P,), 1/m; h = 1, 1/2, 1/4, ...), keeps the best
+    of three, and a parabola through the final triple gives the result. Returns inverse depth (P,)."""
+    def costs_at(inv: torch.Tensor) -> torch.Tensor:  # (k, P) -> (k, P)
+        dep = 1.0 / inv.clamp_min(1e-9)
+        ok = (dep >= min_d) & (dep <= max_d)
+        return sweep_costs(ref_gray, srcs["gray"], srcs["a"], srcs["b"], dep.clamp(min_d, max_d), ok,
+                           window_px=cfg.fine_window_px, best_k=cfg.best_k_views, chunk=2).reshape(inv.shape[0], -1)
+
+    inv = inv0.clone()
+    cost = costs_at(inv[None])[0]
+    cost_m = torch.full_like(cost, 2.0)  # unknown until evaluated
+    cost_p = torch.full_like(cost, 2.0)
+    h = 2.0
+    for _ in range(cfg.fine_levels):
+        h *= 0.5
+        c = costs_at(torch.stack([inv - h * step_inv, inv + h * step_inv]))
+        down = c[0] < torch.minimum(cost, c[1])
+        up = (c[1] < torch.minimum(cost, c[0])) & ~down
+        new_m = torch.where(down, cost_m, torch.where(up, cost, c[0]))
+        new_p = torch.where(up, cost_p, torch.where(down, cost, c[1]))
+        inv = torch.where(down, inv - h * step_inv, torch.where(up, inv + h * step_inv, inv))
+        cost = torch.where(down, c[0], torch.where(up, c[1], cost))
+        cost_m, cost_p = new_m, new_p
+    offset, _ = parabola_offset(cost_m, cost, cost_p)
+    known = (cost_m < 1.999) & (cost_p < 1.999)
+    return inv + torch.where(known, offset, torch.zeros_like(offset)) * h * step_inv
 
 
 def _merge(a: _Best | None, b: _Best, margin: float = 0.0) -> _Best:
@@ -311,7 +355,8 @@ def _merge(a: _Best | None, b: _Best, margin: float = 0.0) -> _Best:
         return b
     # a minimum at the end of its valid range is unreliable and never wins over a proper one
     take = ((b.cost < a.cost - margin) & ~b.border) | (a.border & ~b.border) | (a.border & (b.cost < a.cost))
-    return _Best(*(torch.where(take, getattr(b, f), getattr(a, f)) for f in ("depth", "cost", "second", "border")))
+    return _Best(*(torch.where(take, getattr(b, f), getattr(a, f)) for f in ("depth", "cost", "second", "border",
+                                                                      "step_inv")))
 
 
 def _photometric_filter(best: _Best, ref_std: torch.Tensor, cfg: MvsConfig, min_d: float, max_d: float):
@@ -612,6 +657,29 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         if fams is not None:
             best[r] = _merge(best[r], fams, cfg.family_cost_margin)
     timings["sweep_families"] = time.perf_counter() - t0
+
+    # refinement on finer images
+    t0 = time.perf_counter()
+    if cfg.fine_scale > 1:
+        f = int(cfg.fine_scale)
+        hf, wf = f * h, f * w
+        Kf = [torch.tensor(np.diag([wf / W0, hf / H0, 1.0]) @ K, dtype=dt, device=dev) for K in Ks_in]
+        gray_f = {i: torch.from_numpy(_gray_float(colors[i], hf, wf)).to(dev) for i in used}
+        for r in refs:
+            nb = neighbours[r]
+            rays_f = pixel_rays(Kf[r], hf, wf)
+            rel = [torch.tensor(np.linalg.inv(poses_in[s]) @ poses_in[r], dtype=dt, device=dev) for s in nb]
+            ab = [projection_terms(Kf[s], src_from_ref, rays_f) for s, src_from_ref in zip(nb, rel)]
+            srcs_f = {"gray": torch.stack([gray_f[s] for s in nb])[:, None],
+                      "a": torch.stack([a for a, _ in ab]), "b": torch.stack([b for _, b in ab])}
+            b = best[r]
+            # each fine pixel starts from its coarse pixel's depth and step
+            inv0 = F.interpolate((1.0 / b.depth.clamp_min(1e-6)).reshape(1, 1, h, w), scale_factor=f, mode="nearest")
+            step = F.interpolate(b.step_inv.reshape(1, 1, h, w), scale_factor=f, mode="nearest")
+            inv = _refine_fine(inv0.reshape(-1), step.reshape(-1), gray_f[r], srcs_f, cfg, min_d, max_d)
+            inv = F.avg_pool2d(inv.reshape(1, 1, hf, wf), f).reshape(-1)  # back to the working grid
+            best[r] = _Best(1.0 / inv.clamp_min(1e-9), b.cost, b.second, b.border, b.step_inv)
+    timings["sweep_fine"] = time.perf_counter() - t0
 
     # filtering
     t0 = time.perf_counter()

@@ -118,6 +118,15 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
     return out
 
 
+def _plane_colour(normal_cam: np.ndarray, offset_m: float, depth_flat: np.ndarray, rays: np.ndarray,
+                  rgb_flat: np.ndarray, cfg: PlanarFillConfig, min_px: int = 50) -> np.ndarray | None:
+    """Mean RGB (0-255) of the pixels whose depth (> 0) lies on the plane, or None for fewer than min_px."""
+    px = np.flatnonzero(depth_flat > 0)
+    dz, _ = plane_depth(normal_cam, offset_m, rays[:, px])
+    on = px[(dz > 0) & (np.abs(depth_flat[px] - dz) <= cfg.rim_behind_rel_tol * np.maximum(dz, 1e-9))]
+    return rgb_flat[on].mean(0) if len(on) >= min_px else None
+
+
 def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: np.ndarray, rays: np.ndarray,
                  views: list[NeighbourView], pose: np.ndarray, planes_w: list[tuple[np.ndarray, float]],
                  cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float) -> tuple[list[Fill], dict]:
@@ -139,6 +148,8 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     k1 = np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)
     rgb_f = rgb.astype(np.float32).reshape(-1, 3)
     current_hw = current.reshape(h, w)
+    plane_colour = [_plane_colour(nc, dc, current, rays, rgb_f, cfg) for nc, dc in planes_cam]
+    horizontal = [abs(float(n[2])) > 0.9 for n, _ in planes_w]
     new: list[Fill] = []
     for c in range(1, n):
         if cstats[c, cv2.CC_STAT_AREA] < min_area:
@@ -178,6 +189,9 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
             if not _hides_little(nc, dc, box, current, rays, cfg):
                 continue
             p_sel, d_sel = px[sel], dz[sel]
+            if (cfg.layout_max_colour_diff > 0 and horizontal[int(k)] and plane_colour[int(k)] is not None
+                    and np.abs(rgb_f[p_sel].mean(0) - plane_colour[int(k)]).max() > cfg.layout_max_colour_diff):
+                continue
             accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
             if accepted and keep.any():
                 new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
