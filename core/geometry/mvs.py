@@ -95,7 +95,7 @@ class MvsConfig:
     best_k_views: int = 2
     #: refine every pixel's depth at this multiple of the working resolution after the sweeps (1 = off):
     #: the sweep's minimum, moved by +-1, 1/2, 1/4 ... of its hypothesis step, scored on the finer images.
-    #: 2 makes the depth more precise (a quarter less median error) for about 60 ms per keyframe; off by
+    #: 2 makes the depth more precise (a quarter less median error) for about 120 ms per keyframe; off by
     #: default because the planes of the synthetic rooms gain too little for sure (BENCHMARKS.md)
     fine_scale: int = 1
     #: levels of that refinement, and its ZNCC window (pixels at the fine resolution, odd)
