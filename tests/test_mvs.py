@@ -534,7 +534,6 @@ def test_layout_floor_does_not_run_on_behind_a_uniform_wall(colour_test):
         assert filled["grey wall"] > 500
 
 
-
 @pytest.mark.slow
 def test_fine_refinement_sharpens_the_depth(textured_room):
     """The per-pixel refinement on images twice the working size (fine_scale 2) against the sweep's own

@@ -12,8 +12,9 @@ The matching cost is 1 - ZNCC over a small window (box filters), aggregated over
 mean of the best k. Per pixel the best hypothesis over all families is refined with a parabola in
 inverse depth; optionally (MvsConfig.fine_scale) also on images twice the working size: the pixel's
 depth moved by +-1, 1/2, 1/4, 1/8 of its sweep step, the best of each three kept, a parabola through
-the last three, the result averaged back onto the working grid. Pixels with weak texture, a high cost or an ambiguous cost curve are dropped, and the
-survivors must agree with the depth maps of their neighbours (multi-view geometric consistency).
+the last three, the result averaged back onto the working grid. Pixels with weak texture, a high cost
+or an ambiguous cost curve are dropped, and the survivors must agree with the depth maps of their
+neighbours (multi-view geometric consistency).
 Textureless surfaces therefore come back from the sweep as holes (depth 0), not as wrong depths; the
 piecewise-planar densification (core/geometry/mvs_planar.py, mvs_layout.py) then fills uniform-colour
 regions with planes fitted to their textured rims, propagated across shared edges, or the room's
@@ -315,7 +316,7 @@ def _sweep_family(fam: _Family, ref: dict, srcs: dict, cfg: MvsConfig, min_d: fl
     P = index.numel()
     step = (fam.inv_m[-1] - fam.inv_m[0]) / max(1, fam.inv_m.numel() - 1)
     return _Best(_depth_from_index(fam, index.reshape(P)), fitted.reshape(P), second.reshape(P),
-                 border.reshape(P), step * fam.scale.clamp_min(1e-6).expand(P))
+                 border.reshape(P), step * fam.scale.clamp_min(1e-6))
 
 
 def _refine_fine(inv0: torch.Tensor, step_inv: torch.Tensor, ref_gray: torch.Tensor, srcs: dict, cfg: MvsConfig,
@@ -355,8 +356,8 @@ def _merge(a: _Best | None, b: _Best, margin: float = 0.0) -> _Best:
         return b
     # a minimum at the end of its valid range is unreliable and never wins over a proper one
     take = ((b.cost < a.cost - margin) & ~b.border) | (a.border & ~b.border) | (a.border & (b.cost < a.cost))
-    return _Best(*(torch.where(take, getattr(b, f), getattr(a, f)) for f in ("depth", "cost", "second", "border",
-                                                                      "step_inv")))
+    fields = ("depth", "cost", "second", "border", "step_inv")
+    return _Best(*(torch.where(take, getattr(b, f), getattr(a, f)) for f in fields))
 
 
 def _photometric_filter(best: _Best, ref_std: torch.Tensor, cfg: MvsConfig, min_d: float, max_d: float):

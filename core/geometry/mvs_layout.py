@@ -148,8 +148,10 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     k1 = np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)
     rgb_f = rgb.astype(np.float32).reshape(-1, 3)
     current_hw = current.reshape(h, w)
-    plane_colour = [_plane_colour(nc, dc, current, rays, rgb_f, cfg) for nc, dc in planes_cam]
-    horizontal = [abs(float(n[2])) > 0.9 for n, _ in planes_w]
+    # floors and ceilings: the colour of what already lies on them, for the colour test below
+    plane_colour = [_plane_colour(nc, dc, current, rays, rgb_f, cfg)
+                    if cfg.layout_max_colour_diff > 0 and abs(float(n_w[2])) > 0.9 else None
+                    for (nc, dc), (n_w, _) in zip(planes_cam, planes_w)]
     new: list[Fill] = []
     for c in range(1, n):
         if cstats[c, cv2.CC_STAT_AREA] < min_area:
@@ -189,8 +191,8 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
             if not _hides_little(nc, dc, box, current, rays, cfg):
                 continue
             p_sel, d_sel = px[sel], dz[sel]
-            if (cfg.layout_max_colour_diff > 0 and horizontal[int(k)] and plane_colour[int(k)] is not None
-                    and np.abs(rgb_f[p_sel].mean(0) - plane_colour[int(k)]).max() > cfg.layout_max_colour_diff):
+            colour = plane_colour[int(k)]
+            if colour is not None and np.abs(rgb_f[p_sel].mean(0) - colour).max() > cfg.layout_max_colour_diff:
                 continue
             accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
             if accepted and keep.any():
