@@ -71,6 +71,37 @@ class DetectConfig:
 
 
 @dataclass
+class PhotoRefineConfig:
+    """Photometric refinement of fragment plane offsets for RGB-only input (core/detect/photo_refine.py)."""
+
+    #: on for the mvs backend (depth input needs it not: its planes sit within a centimetre or two)
+    enabled: bool = True
+    #: keyframes are compared at most this wide, pixels
+    max_width_px: int = 640
+    #: support points per plane that enter the cost (a seeded random subset)
+    max_points: int = 300
+    #: a plane with fewer textured points seen by the other keyframes keeps its offset
+    min_points: int = 30
+    #: patch of (2 r + 1)^2 samples, spaced this many pixels apart
+    patch_radius: int = 1
+    patch_step_px: float = 2.0
+    #: a point enters only when its reference patch's grey-level standard deviation reaches this
+    min_texture: float = 3.0
+    #: ... and a plane only when at least this share of its points (seen by a keyframe) is textured
+    min_textured_share: float = 0.5
+    #: a point needs this many other keyframes that see its patch at every candidate offset
+    min_views: int = 1
+    #: search range along the normal, and the coarse and fine steps, metres
+    search_m: float = 0.32
+    coarse_step_m: float = 0.04
+    fine_step_m: float = 0.01
+    #: the plane moves only when the cost drops by at least this (costs are mean 1 - ZNCC, 0-1)
+    min_gain: float = 0.02
+    #: ... and at least this share of the points is better off at the new offset
+    min_agreement: float = 0.8
+
+
+@dataclass
 class TrackConfig:
     """Tracking and fusion into the global map (core/track)."""
 
@@ -216,6 +247,7 @@ class ReconConfig:
     #: neural: full | no_plane_branch | no_voting_branch (the paper's clustering ablations, core/neural/backend.py)
     neural_variant: str = "full"
     detect: DetectConfig = field(default_factory=DetectConfig)
+    photo_refine: PhotoRefineConfig = field(default_factory=PhotoRefineConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
 

@@ -177,6 +177,21 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
     return views, lend
 
 
+def _photo_refined(planes: list, frames: list[Frame], config: Any) -> list:
+    """The fragment's planes moved along their normals to where its keyframes agree best
+    (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo)."""
+    from .detect.photo_refine import prepare_views, refine_plane_offsets
+
+    views = prepare_views([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
+                          config.max_width_px)
+    refined, report = refine_plane_offsets(planes, views, config)
+    moved = [r.shift_m for r in report if r.shift_m != 0.0]
+    if moved:
+        logger.info("photometric refinement moved %d of %d planes (by %s cm)", len(moved), len(planes),
+                    ", ".join(f"{100 * s:+.0f}" for s in moved))
+    return refined
+
+
 def _default_detector() -> Callable:
     from .detect.planes import detect_fragment_planes
 
@@ -453,6 +468,8 @@ class Reconstructor:
                 fragment_planes = neural_planes          # clustered by the backend (timed as 'detect')
             else:
                 fragment_planes = detector(points, normals, weights, vs, cfg.detect)
+                if self.backend == "mvs" and cfg.photo_refine.enabled and fragment_planes:
+                    fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine)
                 timings["detect"] = 1000.0 * (time.perf_counter() - t0)
             n_frag_planes = len(fragment_planes)
             if n_frag_planes == 0:
