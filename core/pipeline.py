@@ -179,8 +179,13 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
 
 def _photo_refined(planes: list, frames: list[Frame], config: Any) -> list:
     """The fragment's planes moved along their normals to where its keyframes agree best
-    (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo)."""
+    (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo).
+    Planes of another type (from a caller's own detector) pass through unchanged."""
     from .detect.photo_refine import prepare_views, refine_plane_offsets
+    from .detect.planes import FragmentPlane
+
+    if not all(isinstance(p, FragmentPlane) for p in planes):
+        return planes
 
     views = prepare_views([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
                           config.max_width_px)
