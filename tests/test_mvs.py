@@ -484,10 +484,11 @@ def test_room_wall_yaw_from_frames_across_the_sequence():
     assert room_wall_yaw_deg(Sequence(), 0, 48) is None
 
 
-def _layout_keyframe(hole_rgb):
+def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180)):
     """One 80x60 keyframe 1.5 m above the floor z = 0, looking level along +y: stereo depth on the floor
-    in rows 48-59 (floor colour), a uniform region without depth above it (rows 0-47, `hole_rgb`) whose
-    rays below the horizon run on to the floor behind it; one neighbour 5 cm to the side."""
+    in rows 48-59 (`floor_rgb`: one colour, or one per row (12, 3)), a uniform region without depth above
+    it (rows 0-47, `hole_rgb`) whose rays below the horizon run on to the floor behind it; one neighbour
+    5 cm to the side."""
     from planarrecon_blender.core.geometry.mvs_planar import NeighbourView
 
     h, w = 60, 80
@@ -502,7 +503,7 @@ def _layout_keyframe(hole_rgb):
     labels = np.zeros((h, w), np.int32)
     labels[:48] = 1
     rgb = np.zeros((h, w, 3), np.uint8)
-    rgb[48:] = (200, 190, 180)
+    rgb[48:] = np.broadcast_to(np.asarray(floor_rgb, np.uint8).reshape(-1, 1, 3), (12, w, 3))
     rgb[:48] = hole_rgb
     src_from_ref = np.eye(4)
     src_from_ref[0, 3] = -0.05
@@ -532,6 +533,24 @@ def test_layout_floor_does_not_run_on_behind_a_uniform_wall(colour_test):
         assert filled["grey wall"] == 0
     else:
         assert filled["grey wall"] > 500
+
+
+def test_layout_floor_colour_test_is_local_to_the_rim():
+    """A shaded floor (dark near the camera, brighter towards the hole, as under a window or a lamp)
+    runs on into a hole of the colour it has at the hole's rim: filled, although that colour is far
+    (more than layout_max_colour_diff) from the floor's mean colour in the keyframe."""
+    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    cfg = PlanarFillConfig()
+    rows = np.linspace(0.0, 1.0, 12)[:, None]  # row 48 (next to the hole) .. row 59 (nearest the camera)
+    floor = np.round((1 - rows) * [170, 140, 90] + rows * [90, 65, 30])
+    hole = (172, 142, 92)
+    assert np.abs(floor.mean(0) - hole).max() > cfg.layout_max_colour_diff
+    depth, labels, rgb, rays, views, pose = _layout_keyframe(hole, floor)
+    fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, [(np.array([0.0, 0.0, 1.0]), 0.0)], cfg,
+                            min_depth_m=0.3, max_depth_m=6.0)
+    assert sum(len(f.pixels) for f in fills) > 500
 
 
 @pytest.mark.slow
