@@ -71,6 +71,38 @@ class DetectConfig:
 
 
 @dataclass
+class EdgeRefineConfig:
+    """Wall offsets from their floor and ceiling edges (core/detect/edge_refine.py), for the walls the
+    photometric refinement found no texture on (mvs backend)."""
+
+    enabled: bool = True
+    #: walls: |normal z| at most this; and at least this many support points
+    max_wall_abs_nz: float = 0.1
+    min_points: int = 200
+    #: floor / ceiling: normal within acos(level_min_cos) of vertical, within level_band_m of the lowest /
+    #: highest such plane (the one with the most points among those)
+    level_min_cos: float = 0.98
+    level_band_m: float = 0.15
+    #: candidate offsets +-search_m in steps of step_m; points along the edge every line_step_m
+    search_m: float = 0.32
+    step_m: float = 0.01
+    line_step_m: float = 0.03
+    #: the colour step is measured between the pixels this far to either side of the projected edge
+    edge_offset_px: float = 3.0
+    #: and the wall next to the edge compared with the wall this far from it
+    high_m: float = 0.15
+    #: a view counts at an offset with at least this many edge points inside it, seen from the room side
+    min_samples: int = 10
+    #: the move: contrast (sum over RGB of the median step, grey levels) at least min_contrast and
+    #: min_ratio times that at the current offset; in at least min_same_share of the views the wall
+    #: next to the edge within max_wall_colour_diff (sum over RGB) of the wall farther up
+    min_contrast: float = 40.0
+    min_ratio: float = 3.0
+    max_wall_colour_diff: float = 30.0
+    min_same_share: float = 0.5
+
+
+@dataclass
 class PhotoRefineConfig:
     """Photometric refinement of fragment plane offsets for RGB-only input (core/detect/photo_refine.py)."""
 
@@ -248,6 +280,7 @@ class ReconConfig:
     neural_variant: str = "full"
     detect: DetectConfig = field(default_factory=DetectConfig)
     photo_refine: PhotoRefineConfig = field(default_factory=PhotoRefineConfig)
+    edge_refine: EdgeRefineConfig = field(default_factory=EdgeRefineConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
 

@@ -177,23 +177,32 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
     return views, lend
 
 
-def _photo_refined(planes: list, frames: list[Frame], config: Any) -> list:
+def _photo_refined(planes: list, frames: list[Frame], config: Any, edge_config: Any = None) -> list:
     """The fragment's planes moved along their normals to where its keyframes agree best
-    (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo).
+    (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo); then the
+    walls without texture, to their strongest edges with the floor and the ceiling
+    (core.detect.edge_refine, when ``edge_config`` is enabled).
     Planes of another type (from a caller's own detector) pass through unchanged."""
     from .detect.photo_refine import prepare_views, refine_plane_offsets
     from .detect.planes import FragmentPlane
 
     if not all(isinstance(p, FragmentPlane) for p in planes):
         return planes
-
-    views = prepare_views([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
-                          config.max_width_px)
-    refined, report = refine_plane_offsets(planes, views, config)
+    colors, Ks, poses = [f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames]
+    refined, report = refine_plane_offsets(planes, prepare_views(colors, Ks, poses, config.max_width_px), config)
     moved = [r.shift_m for r in report if r.shift_m != 0.0]
     if moved:
         logger.info("photometric refinement moved %d of %d planes (by %s cm)", len(moved), len(planes),
                     ", ".join(f"{100 * s:+.0f}" for s in moved))
+    if edge_config is not None and edge_config.enabled and all(np.asarray(c).ndim == 3 for c in colors):
+        from .detect.edge_refine import prepare_colour_views, refine_wall_offsets
+
+        views = prepare_colour_views(colors, Ks, poses, config.max_width_px)
+        refined, edges = refine_wall_offsets(refined, views, edge_config, skip=[r.points > 0 for r in report])
+        moved = [r.shift_m for r in edges if r.shift_m != 0.0]
+        if moved:
+            logger.info("edge refinement moved %d walls (by %s cm)", len(moved),
+                        ", ".join(f"{100 * s:+.0f}" for s in moved))
     return refined
 
 
@@ -474,7 +483,7 @@ class Reconstructor:
             else:
                 fragment_planes = detector(points, normals, weights, vs, cfg.detect)
                 if self.backend == "mvs" and cfg.photo_refine.enabled and fragment_planes:
-                    fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine)
+                    fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine, cfg.edge_refine)
                 timings["detect"] = 1000.0 * (time.perf_counter() - t0)
             n_frag_planes = len(fragment_planes)
             if n_frag_planes == 0:

@@ -1,0 +1,200 @@
+"""Wall offsets from the edges where a wall meets the floor and the ceiling (RGB-only input).
+
+A uniform (textureless) wall gives the stereo nothing to match and the photometric refinement
+(photo_refine.py) no evidence: its offset comes from the planar fill and the room layout, and can
+be 10-30 cm off. Its bottom and top edges, where it meets the floor and the ceiling, are visible
+though, as a colour step in the images, and the floor's height is well measured (it is textured,
+or seen at grazing angles by every keyframe). Here each such wall is moved along its normal to
+where those edges, projected into the fragment's keyframes, show the strongest colour step:
+
+1. the floor (the largest level up-facing plane at the lowest height of the fragment) and the
+   ceiling (likewise, down-facing, at the highest); their heights are the medians of their points;
+2. for every candidate offset (+-search_m in steps of step_m), the line where the shifted wall meets
+   that height, sampled along the wall's support (every line_step_m);
+3. per keyframe that sees the line from the room side, the median colour difference between the
+   pixels ``edge_offset_px`` to either side of the projected line (the wall side and the floor or
+   ceiling side); the contrast is the sum over RGB of its absolute value, averaged over the views
+   that see the line;
+4. the wall moves to the peak (a parabola through its neighbours) only when the peak lies inside the
+   search range, its contrast is at least ``min_contrast`` and ``min_ratio`` times the contrast at
+   the current offset, and in most views (``min_same_share``) the wall just above the edge has the
+   colour of the wall higher up (``high_m``): the edge of a sofa or a rug in front of the wall is
+   no wall-floor edge.
+
+Only walls without photometric evidence are tried (the caller's ``skip``). Planes are
+``normal . x + offset = 0`` with the normal on the observed side, world metres, z up; poses
+camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at image
+coordinates (j + 0.5, i + 0.5).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..config import EdgeRefineConfig
+from .photo_refine import GrayViews, _project, _sample
+from .planes import FragmentPlane
+
+
+@dataclass
+class EdgeRefinement:
+    """What the edge refinement did to one plane.
+
+    shift_m:   the offset change applied (0 when kept), metres; the plane moved by -shift_m along its normal.
+    lines:     edges (floor, ceiling) that entered the contrast.
+    contrast_before / contrast_after: the mean colour step (sum over RGB, 0-765) at the old / new offset.
+    """
+
+    shift_m: float
+    lines: int = 0
+    contrast_before: float = float("nan")
+    contrast_after: float = float("nan")
+
+
+def prepare_colour_views(colors: list[np.ndarray], Ks: list[np.ndarray], poses_c2w: list[np.ndarray],
+                         max_width_px: int) -> list[GrayViews]:
+    """One GrayViews per RGB channel (images at most ``max_width_px`` wide, area-averaged, lightly
+    blurred), sharing the scaled intrinsics and the poses."""
+    from .photo_refine import prepare_views
+
+    out = []
+    for ch in range(3):
+        out.append(prepare_views([np.ascontiguousarray(np.asarray(c)[..., ch]) for c in colors], Ks, poses_c2w,
+                                 max_width_px))
+    return out
+
+
+def _level_plane(planes: list[FragmentPlane], up: bool, min_cos: float, band_m: float) -> FragmentPlane | None:
+    """The floor (up=True: up-facing, lowest) or the ceiling (down-facing, highest): the plane with the
+    most points among the level ones within band_m of the extreme height."""
+    sign = 1.0 if up else -1.0
+    level = [p for p in planes if sign * float(p.normal[2]) > min_cos and len(p.points)]
+    if not level:
+        return None
+    heights = np.array([sign * float(np.median(p.points[:, 2])) for p in level])
+    near = [p for p, z in zip(level, heights) if z <= heights.min() + band_m]
+    return max(near, key=lambda p: len(p.points))
+
+
+def _sample_rgb(views: list[GrayViews], uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RGB (V, N, 3) at image coordinates uv (V, N, 2) of every view, and whether inside."""
+    index = np.arange(len(views[0].images)).reshape(-1, 1)
+    vals = [_sample(v.images, index, uv - 0.5) for v in views]  # image coordinates -> array positions
+    return np.stack([a for a, _ in vals], -1), vals[0][1]
+
+
+def _edge_curve(views: list[GrayViews], normal: np.ndarray, offset: float, points: np.ndarray, height_m: float,
+                up: float, shifts_m: np.ndarray, config: EdgeRefineConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """Contrast (J,) of the wall's edge at height_m for each shift (NaN where no view sees it), and the
+    share of views (J,) where the wall above the edge has the colour of the wall higher up.
+    up = +1 for the floor edge (the wall lies above it), -1 for the ceiling edge."""
+    along = np.cross(normal, [0.0, 0.0, 1.0])
+    along /= np.linalg.norm(along)
+    t = points @ along
+    lo, hi = np.percentile(t, [3.0, 97.0])
+    ts = np.arange(lo, hi, config.line_step_m)
+    if len(ts) < config.min_samples:
+        return None
+    flat = np.array([normal[0], normal[1], 0.0])
+    z_axis = np.array([0.0, 0.0, 1.0])
+    # the line of the plane n.x + offset + s = 0 at the height: base + t * along
+    base = -(offset + shifts_m + normal[2] * height_m)[:, None] / (flat @ flat) * flat + height_m * z_axis   # (J, 3)
+    line = base[:, None, :] + ts[None, :, None] * along                                                    # (J, T, 3)
+    j, n_t = line.shape[:2]
+    # per view, the edge's image direction and its normal there (towards the wall side)
+    uv0, z0 = _project(views[0], line.reshape(-1, 3))
+    uv_t, _ = _project(views[0], (line + 0.02 * along).reshape(-1, 3))
+    uv_w, _ = _project(views[0], (line + up * 0.02 * z_axis).reshape(-1, 3))
+    tangent = uv_t - uv0
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=-1, keepdims=True), 1e-9)
+    side = uv_w - uv0
+    side -= (side * tangent).sum(-1, keepdims=True) * tangent
+    side /= np.maximum(np.linalg.norm(side, axis=-1, keepdims=True), 1e-9)
+    uv_high, z_high = _project(views[0], (line + up * config.high_m * z_axis).reshape(-1, 3))
+    rgb, ok = [], (z0 > 0.1) & (z_high > 0.1)
+    for uv in (uv0 + config.edge_offset_px * side,      # the wall next to the edge
+               uv0 - config.edge_offset_px * side,      # the floor (ceiling) next to it
+               uv_high):                                # the wall farther from it
+        vals, inside = _sample_rgb(views, uv)
+        rgb.append(vals.reshape(len(uv), j, n_t, 3))
+        ok = ok & inside
+    ok = ok.reshape(len(uv0), j, n_t)
+    centres = views[0].c2w[:, :3, 3]
+    room_side = (centres @ normal)[:, None] + offset + shifts_m[None, :] > 0.05                             # (V, J)
+    ok &= room_side[..., None]
+    edge = np.where(ok[..., None], rgb[0] - rgb[1], np.nan)
+    same = np.where(ok[..., None], rgb[0] - rgb[2], np.nan)
+    counted = ok.sum(-1) >= config.min_samples                                                             # (V, J)
+    if not counted.any():
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)                # all-NaN rows of views that miss the line
+        step = np.abs(np.nanmedian(edge, axis=2)).sum(-1)                                                 # (V, J)
+        wall_step = np.abs(np.nanmedian(same, axis=2)).sum(-1)
+    n_views = np.maximum(counted.sum(0), 1)                  # an offset no view sees has contrast 0
+    contrast = np.where(counted, step, 0.0).sum(0) / n_views
+    same_share = (counted & (wall_step <= config.max_wall_colour_diff)).sum(0) / n_views
+    return contrast, same_share
+
+
+def _parabola_peak(x: np.ndarray, y: np.ndarray, k: int) -> float:
+    """Vertex of the parabola through samples k-1, k, k+1 (x evenly spaced) of a maximum."""
+    a, b, c = y[k - 1], y[k], y[k + 1]
+    den = a - 2 * b + c
+    if not np.isfinite(den) or den >= -1e-12:
+        return float(x[k])
+    return float(x[k] + 0.5 * (a - c) / den * (x[1] - x[0]))
+
+
+def refine_wall(plane: FragmentPlane, floor: FragmentPlane | None, ceiling: FragmentPlane | None,
+                views: list[GrayViews], config: EdgeRefineConfig) -> tuple[FragmentPlane, EdgeRefinement]:
+    """One wall moved along its normal to its strongest floor and ceiling edges (or kept)."""
+    n = np.asarray(plane.normal, np.float64)
+    d = float(plane.offset)
+    pts = np.asarray(plane.points, np.float64)
+    kept = EdgeRefinement(0.0)
+    if abs(n[2]) > config.max_wall_abs_nz or len(pts) < config.min_points or len(views[0].images) < 1:
+        return plane, kept
+    shifts = np.arange(-config.search_m, config.search_m + 1e-9, config.step_m)
+    curves = []
+    for level, up in ((floor, 1.0), (ceiling, -1.0)):
+        if level is None:
+            continue
+        r = _edge_curve(views, n, d, pts, float(np.median(level.points[:, 2])), up, shifts, config)
+        if r is not None:
+            curves.append(r)
+    if not curves:
+        return plane, kept
+    contrast = np.mean([c for c, _ in curves], 0)
+    same_share = np.mean([s for _, s in curves], 0)
+    k = int(np.argmax(contrast))
+    k0 = int(np.argmin(np.abs(shifts)))
+    report = EdgeRefinement(0.0, len(curves), float(contrast[k0]), float(contrast[k]))
+    inside = 2 <= k <= len(shifts) - 3
+    if not (inside and contrast[k] >= config.min_contrast and contrast[k] >= config.min_ratio * contrast[k0]
+            and same_share[k] >= config.min_same_share):
+        return plane, report
+    shift = _parabola_peak(shifts, contrast, k)
+    report.shift_m = shift
+    moved = replace(plane, offset=d + shift, points=(pts - shift * n).astype(np.float32))
+    return moved, report
+
+
+def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], config: EdgeRefineConfig,
+                        skip: list[bool] | None = None) -> tuple[list[FragmentPlane], list[EdgeRefinement]]:
+    """Every wall of a fragment (not in ``skip``) refined by its floor and ceiling edges."""
+    floor = _level_plane(planes, True, config.level_min_cos, config.level_band_m)
+    ceiling = _level_plane(planes, False, config.level_min_cos, config.level_band_m)
+    out, report = [], []
+    for i, plane in enumerate(planes):
+        if skip is not None and skip[i]:
+            out.append(plane)
+            report.append(EdgeRefinement(0.0))
+            continue
+        p, r = refine_wall(plane, floor, ceiling, views, config)
+        out.append(p)
+        report.append(r)
+    return out, report

@@ -1,0 +1,95 @@
+"""Wall offsets from their floor edges (core/detect/edge_refine.py) on analytic renders."""
+
+import numpy as np
+import pytest
+
+from planarrecon_blender.core.config import EdgeRefineConfig
+from planarrecon_blender.core.detect.edge_refine import prepare_colour_views, refine_wall_offsets
+from planarrecon_blender.core.detect.planes import FragmentPlane
+
+from .scenes import intrinsics, look_at, render, room_scene
+
+W, H = 320, 240
+
+
+def _views(quads, n_views: int = 7):
+    """Keyframes walking 0.6 m sideways, 2.8 m in front of the back wall (y = 3), looking at it and at
+    the floor in front of it."""
+    K = intrinsics(W, H)
+    poses = [look_at(np.array([1.7 + x, 0.2, 1.3]), np.array([1.9 + x, 3.0, 0.9]))
+             for x in np.linspace(0.0, 0.6, n_views)]
+    colors = [render(quads, K, p, W, H)[0] for p in poses]
+    return prepare_colour_views(colors, [K] * n_views, poses, max_width_px=640)
+
+
+def _face(quads, axis: int, sign: float, at: float):
+    return next(q for q in quads if q.normal[axis] * sign > 0.99 and abs(q.origin[axis] - at) < 0.01)
+
+
+def _plane_on(quad, shift_m: float, rng, n_points: int = 2000) -> FragmentPlane:
+    """A fragment plane of the quad's surface, moved by shift_m towards the cameras (points too)."""
+    a = rng.uniform(0.2, quad.size_u - 0.2, n_points)
+    b = rng.uniform(0.2, quad.size_v - 0.2, n_points)
+    pts = quad.origin + a[:, None] * quad.u_axis + b[:, None] * quad.v_axis + shift_m * quad.normal
+    return FragmentPlane(normal=quad.normal.copy(), offset=quad.offset - shift_m,
+                         points=pts.astype(np.float32), support=n_points)
+
+
+def _scene(seed: int = 3):
+    quads = room_scene(seed=seed, table=False, textureless_walls=True)
+    return quads, _face(quads, 1, -1.0, 3.0), _face(quads, 2, 1.0, 0.0)   # back wall (normal -y), floor
+
+
+@pytest.mark.parametrize("shift_m", [0.15, -0.2, 0.1, -0.3])
+def test_a_textureless_wall_placed_off_moves_to_its_floor_edge(shift_m):
+    quads, wall, floor = _scene()
+    rng = np.random.default_rng(0)
+    planes = [_plane_on(wall, shift_m, rng), _plane_on(floor, 0.0, rng)]
+    (moved, floor_out), (report, floor_report) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
+    assert report.lines == 1                                 # the floor edge (the ceiling is out of view)
+    assert abs(moved.offset - wall.offset) < 0.02, (moved.offset, wall.offset, report)
+    assert report.contrast_after > report.contrast_before
+    assert np.allclose(moved.points.astype(float) @ wall.normal + wall.offset, 0.0, atol=0.025)
+    assert floor_out is planes[1] and floor_report.shift_m == 0.0     # floors are not walls
+
+
+@pytest.mark.parametrize("shift_m", [0.04, -0.07])
+def test_a_wall_a_few_centimetres_off_is_never_moved_away(shift_m):
+    """Its edge still lies within a few pixels of the projected line: the contrast there is most of the
+    peak's, below min_ratio of it, so the wall stays (or moves towards its surface)."""
+    quads, wall, floor = _scene()
+    rng = np.random.default_rng(2)
+    planes = [_plane_on(wall, shift_m, rng), _plane_on(floor, 0.0, rng)]
+    (moved, _), _ = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
+    assert abs(moved.offset - wall.offset) <= abs(shift_m) + 1e-6
+
+
+def test_a_wall_at_its_edge_stays():
+    quads, wall, floor = _scene(seed=4)
+    rng = np.random.default_rng(1)
+    planes = [_plane_on(wall, 0.0, rng), _plane_on(floor, 0.0, rng)]
+    (moved, _), (report, _) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
+    assert abs(moved.offset - wall.offset) < 0.01, report
+    assert report.contrast_before >= EdgeRefineConfig().min_contrast   # the edge is there, and already met
+
+
+def test_no_colour_step_no_move():
+    """A floor of the wall's own colour shows no edge: the wall keeps its offset."""
+    quads, wall, floor = _scene()
+    floor.texture = np.broadcast_to(wall.texture[0, 0], floor.texture.shape).copy()
+    rng = np.random.default_rng(0)
+    planes = [_plane_on(wall, 0.15, rng), _plane_on(floor, 0.0, rng)]
+    (moved, _), (report, _) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
+    assert moved is planes[0] and report.shift_m == 0.0
+
+
+def test_without_a_floor_or_when_skipped_the_wall_stays():
+    quads, wall, floor = _scene()
+    rng = np.random.default_rng(0)
+    off = _plane_on(wall, 0.15, rng)
+    views = _views(quads)
+    (alone,), (report,) = refine_wall_offsets([off], views, EdgeRefineConfig())
+    assert alone is off and report.lines == 0
+    planes = [off, _plane_on(floor, 0.0, rng)]
+    (skipped, _), _ = refine_wall_offsets(planes, views, EdgeRefineConfig(), skip=[True, False])
+    assert skipped is off
