@@ -82,7 +82,7 @@ def _level_plane(planes: list[FragmentPlane], up: bool, min_cos: float, band_m: 
 def _sample_rgb(views: list[GrayViews], uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """RGB (V, N, 3) at image coordinates uv (V, N, 2) of every view, and whether inside."""
     index = np.arange(len(views[0].images)).reshape(-1, 1)
-    vals = [_sample(v.images, index, uv - 0.5) for v in views]  # image coordinates -> array positions
+    vals = [_sample(v.images, index, uv) for v in views]
     return np.stack([a for a, _ in vals], -1), vals[0][1]
 
 

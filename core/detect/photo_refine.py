@@ -114,10 +114,11 @@ def _project(views: GrayViews, x_world: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _sample(images: np.ndarray, view: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear grey levels of ``images`` (V, H, W) at pixels uv (..., 2) of the views ``view`` (an
-    int array broadcastable to uv's leading shape); and whether each pixel lies inside its image."""
+    """Bilinear grey levels of ``images`` (V, H, W) at image coordinates uv (..., 2) of the views ``view``
+    (an int array broadcastable to uv's leading shape; pixel (row i, column j) has its centre at
+    (j + 0.5, i + 0.5)); and whether each point lies inside its image."""
     _, h, w = images.shape
-    u, v = uv[..., 0], uv[..., 1]
+    u, v = uv[..., 0] - 0.5, uv[..., 1] - 0.5                        # image coordinates -> array positions
     inside = (u >= 0) & (v >= 0) & (u <= w - 1.001) & (v <= h - 1.001)
     u = np.clip(u, 0, w - 1.001)
     v = np.clip(v, 0, h - 1.001)
