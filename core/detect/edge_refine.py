@@ -88,8 +88,8 @@ def _sample_rgb(views: list[GrayViews], uv: np.ndarray) -> tuple[np.ndarray, np.
 
 def _edge_curve(views: list[GrayViews], normal: np.ndarray, offset: float, points: np.ndarray, height_m: float,
                 up: float, shifts_m: np.ndarray, config: EdgeRefineConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """Contrast (J,) of the wall's edge at height_m for each shift (NaN where no view sees it), and the
-    share of views (J,) where the wall above the edge has the colour of the wall higher up.
+    """Contrast (J,) of the wall's edge at height_m for each shift (0 where no view sees it), and the
+    share of the views seeing it (J,) where the wall next to the edge has the colour of the wall farther up.
     up = +1 for the floor edge (the wall lies above it), -1 for the ceiling edge."""
     along = np.cross(normal, [0.0, 0.0, 1.0])
     along /= np.linalg.norm(along)
