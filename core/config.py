@@ -76,8 +76,9 @@ class EdgeRefineConfig:
     photometric refinement found no texture on (mvs backend)."""
 
     enabled: bool = True
-    #: walls: |normal z| at most this; and at least this many support points
-    max_wall_abs_nz: float = 0.1
+    #: walls: |normal z| at most this (the edge search takes the wall for vertical: one tilted by 3 deg
+    #: is 6 cm off at the floor for every metre of height); and at least this many support points
+    max_wall_abs_nz: float = 0.03
     min_points: int = 200
     #: floor / ceiling: normal within acos(level_min_cos) of vertical, within level_band_m of the lowest /
     #: highest such plane (the one with the most points among those)

@@ -52,6 +52,8 @@ class EdgeRefinement:
     lines: int = 0
     contrast_before: float = float("nan")
     contrast_after: float = float("nan")
+    #: how far the edge moves in the keyframes per metre of offset at the peak (pixels; mean over views)
+    px_per_m: float = float("nan")
 
 
 def prepare_colour_views(colors: list[np.ndarray], Ks: list[np.ndarray], poses_c2w: list[np.ndarray],
@@ -137,7 +139,15 @@ def _edge_curve(views: list[GrayViews], normal: np.ndarray, offset: float, point
     n_views = np.maximum(counted.sum(0), 1)                  # an offset no view sees has contrast 0
     contrast = np.where(counted, step, 0.0).sum(0) / n_views
     same_share = (counted & (wall_step <= config.max_wall_colour_diff)).sum(0) / n_views
-    return contrast, same_share
+    # how far the edge moves in the images per metre of offset (V, J), across the line
+    uv = uv0.reshape(len(uv0), j, n_t, 2)
+    move = np.abs((np.diff(uv, axis=1) * side.reshape(len(uv0), j, n_t, 2)[:, :-1]).sum(-1)) / np.diff(shifts_m)[None, :, None]
+    move = np.concatenate([move, move[:, -1:]], 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        px_per_m = np.nanmedian(np.where(ok, move, np.nan), axis=2)                                        # (V, J)
+    px_per_m = np.where(counted, np.nan_to_num(px_per_m), 0.0).sum(0) / n_views
+    return contrast, same_share, px_per_m
 
 
 def _parabola_peak(x: np.ndarray, y: np.ndarray, k: int) -> float:
@@ -168,11 +178,12 @@ def refine_wall(plane: FragmentPlane, floor: FragmentPlane | None, ceiling: Frag
             curves.append(r)
     if not curves:
         return plane, kept
-    contrast = np.mean([c for c, _ in curves], 0)
-    same_share = np.mean([s for _, s in curves], 0)
+    contrast = np.mean([c for c, _, _ in curves], 0)
+    same_share = np.mean([s for _, s, _ in curves], 0)
+    px_per_m = np.mean([m for _, _, m in curves], 0)
     k = int(np.argmax(contrast))
     k0 = int(np.argmin(np.abs(shifts)))
-    report = EdgeRefinement(0.0, len(curves), float(contrast[k0]), float(contrast[k]))
+    report = EdgeRefinement(0.0, len(curves), float(contrast[k0]), float(contrast[k]), float(px_per_m[k]))
     inside = 2 <= k <= len(shifts) - 3
     if not (inside and contrast[k] >= config.min_contrast and contrast[k] >= config.min_ratio * contrast[k0]
             and same_share[k] >= config.min_same_share):
