@@ -73,7 +73,8 @@ class DetectConfig:
 @dataclass
 class EdgeRefineConfig:
     """Wall offsets from their floor and ceiling edges (core/detect/edge_refine.py), for the walls the
-    photometric refinement found no texture on (mvs backend)."""
+    photometric refinement found no texture on (mvs backend; it runs after that refinement, so only
+    while PhotoRefineConfig.enabled)."""
 
     enabled: bool = True
     #: walls: |normal z| at most this (the edge search takes the wall for vertical: one tilted by 3 deg
