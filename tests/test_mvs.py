@@ -516,12 +516,11 @@ def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180)):
 def test_layout_floor_does_not_run_on_behind_a_uniform_wall(colour_test):
     """The floor's layout plane fills a uniform hole of the floor's colour (the floor going on, far away),
     but not a grey wall standing on it whose rays would meet the floor behind it; without the colour test
-    (both colour tests off) the wall is wrongly filled with the floor."""
+    (layout_max_colour_diff = 0) the wall is wrongly filled with the floor."""
     from planarrecon_blender.core.geometry.mvs_layout import layout_fills
     from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
 
-    cfg = PlanarFillConfig() if colour_test else PlanarFillConfig(layout_max_colour_diff=0.0,
-                                                                   layout_max_mean_colour_diff=0.0)
+    cfg = PlanarFillConfig() if colour_test else PlanarFillConfig(layout_max_colour_diff=0.0)
     floor = [(np.array([0.0, 0.0, 1.0]), 0.0)]
     filled = {}
     for name, colour in (("floor colour", (196, 186, 176)), ("grey wall", (130, 125, 120))):

@@ -118,15 +118,6 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
     return out
 
 
-def _plane_colour(normal_cam: np.ndarray, offset_m: float, depth_flat: np.ndarray, rays: np.ndarray,
-                  rgb_flat: np.ndarray, cfg: PlanarFillConfig, min_px: int = 50) -> np.ndarray | None:
-    """Mean RGB (0-255) of the pixels whose depth (> 0) lies on the plane, or None for fewer than min_px."""
-    px = np.flatnonzero(depth_flat > 0)
-    dz, _ = plane_depth(normal_cam, offset_m, rays[:, px])
-    on = px[(dz > 0) & (np.abs(depth_flat[px] - dz) <= cfg.rim_behind_rel_tol * np.maximum(dz, 1e-9))]
-    return rgb_flat[on].mean(0) if len(on) >= min_px else None
-
-
 def _colour_step(part: np.ndarray, on_rim: np.ndarray, rgb_crop: np.ndarray, ring_px: int) -> float:
     """Largest channel difference (0-255) between the mean colour of the rim pixels that lie on the plane
     (on_rim, (h, w) bool) and that of the hole's pixels (part, (h, w) bool) within ring_px of them: a
@@ -160,10 +151,8 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     k1 = np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)
     rgb_f = rgb.astype(np.float32).reshape(-1, 3)
     current_hw = current.reshape(h, w)
-    # floors and ceilings get the colour tests below: the colour of what already lies on them
+    # floors and ceilings get the colour test below
     horizontal = [abs(float(n_w[2])) > 0.9 for n_w, _ in planes_w]
-    plane_colour = [_plane_colour(nc, dc, current, rays, rgb_f, cfg) if horiz and cfg.layout_max_mean_colour_diff > 0
-                    else None for (nc, dc), horiz in zip(planes_cam, horizontal)]
     new: list[Fill] = []
     for c in range(1, n):
         if cstats[c, cv2.CC_STAT_AREA] < min_area:
@@ -210,9 +199,6 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                 step = _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
                 if step > cfg.layout_max_colour_diff:
                     continue
-            colour = plane_colour[int(k)]
-            if colour is not None and np.abs(rgb_f[p_sel].mean(0) - colour).max() > cfg.layout_max_mean_colour_diff:
-                continue
             accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
             if accepted and keep.any():
                 new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))

@@ -136,12 +136,6 @@ class PlanarFillConfig:
     #: shows a step where it stands on the floor; the slow shading across a real floor or ceiling does not
     #: count, being compared locally. Walls are exempt
     layout_max_colour_diff: float = 30.0
-    #: and its mean colour within this of the mean colour of the keyframe's pixels on the plane (largest
-    #: channel difference, 0-255; 0 = no test), for a hole that spans both the floor and a wall standing
-    #: on it, where the rim test sees only the floor's continuation. Measured: shaded real floor and
-    #: ceiling fills 36-43 from the plane's mean, fills running through an L-shaped room's walls 50-120;
-    #: 48 lies between (BENCHMARKS.md)
-    layout_max_mean_colour_diff: float = 48.0
     #: second check, against the neighbours' filled maps: a fill is dropped when more than this fraction
     #: of the neighbour depths it meets lie behind it
     max_cross_fraction: float = 0.2
