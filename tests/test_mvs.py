@@ -484,11 +484,11 @@ def test_room_wall_yaw_from_frames_across_the_sequence():
     assert room_wall_yaw_deg(Sequence(), 0, 48) is None
 
 
-def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180)):
+def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180), hole_labels=1):
     """One 80x60 keyframe 1.5 m above the floor z = 0, looking level along +y: stereo depth on the floor
     in rows 48-59 (`floor_rgb`: one colour, or one per row (12, 3)), a uniform region without depth above
-    it (rows 0-47, `hole_rgb`) whose rays below the horizon run on to the floor behind it; one neighbour
-    5 cm to the side."""
+    it (rows 0-47, `hole_rgb`: one colour or one per row (48, 3); `hole_labels`: its region id, or one
+    per row) whose rays below the horizon run on to the floor behind it; one neighbour 5 cm to the side."""
     from planarrecon_blender.core.geometry.mvs_planar import NeighbourView
 
     h, w = 60, 80
@@ -501,10 +501,10 @@ def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180)):
     depth = np.zeros((h, w), np.float32)
     depth[48:] = (1.5 / rays[1].reshape(h, w))[48:]  # the floor, where camera y = 1.5 m
     labels = np.zeros((h, w), np.int32)
-    labels[:48] = 1
+    labels[:48] = np.broadcast_to(np.asarray(hole_labels, np.int32).reshape(-1, 1), (48, w))
     rgb = np.zeros((h, w, 3), np.uint8)
     rgb[48:] = np.broadcast_to(np.asarray(floor_rgb, np.uint8).reshape(-1, 1, 3), (12, w, 3))
-    rgb[:48] = hole_rgb
+    rgb[:48] = np.broadcast_to(np.asarray(hole_rgb, np.uint8).reshape(-1, 1, 3), (48, w, 3))
     src_from_ref = np.eye(4)
     src_from_ref[0, 3] = -0.05
     view = NeighbourView(rgb.astype(np.float32), np.zeros((h, w), np.float32), K, src_from_ref,
@@ -551,6 +551,25 @@ def test_layout_floor_colour_test_is_local_to_the_rim():
     fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, [(np.array([0.0, 0.0, 1.0]), 0.0)], cfg,
                             min_depth_m=0.3, max_depth_m=6.0)
     assert sum(len(f.pixels) for f in fills) > 500
+
+
+def test_layout_floor_takes_the_floor_part_of_a_hole_and_not_the_wall_on_it():
+    """One hole joins two uniform regions: a grey wall (rows 30-39, below the horizon) standing on the
+    floor's continuation in the floor's colour (rows 40-47). Along the hole's rim on the floor plane the
+    colour goes on without a step; each region on its own, the floor part is filled and the wall is not
+    (its rim on the floor plane has no measured depth)."""
+    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    rows = np.arange(48)
+    wall = rows < 40
+    hole_rgb = np.where(wall[:, None], [[130, 125, 120]], [[200, 190, 180]])
+    depth, labels, rgb, rays, views, pose = _layout_keyframe(hole_rgb, hole_labels=np.where(wall, 1, 2))
+    fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, [(np.array([0.0, 0.0, 1.0]), 0.0)],
+                            PlanarFillConfig(), min_depth_m=0.3, max_depth_m=6.0)
+    filled_rows = np.concatenate([f.pixels for f in fills]) // 80 if fills else np.zeros(0, int)
+    assert len(filled_rows) > 300 and filled_rows.min() >= 40      # the floor's part, rows 40-47
+    assert not np.any(filled_rows < 40)                              # and none of the wall
 
 
 @pytest.mark.slow

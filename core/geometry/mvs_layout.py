@@ -170,37 +170,42 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
         choice = np.argmin(depth_k, 0)
         dz = depth_k[choice, np.arange(len(px))]
         ok = np.isfinite(dz) & (dz >= min_depth_m) & (dz <= max_depth_m)
-        region = int(labels.reshape(-1)[px[0]])
+        label_px = labels.reshape(-1)[px]
         for k in np.unique(choice[ok]):
-            sel = ok & (choice == k)
-            if sel.sum() < min_area:
-                continue
-            nc, dc = planes_cam[int(k)]
-            # support: depths on the hole's rim lie on this plane (a wall's edge with the ceiling, ...)
-            part = np.zeros(hole.shape, np.uint8)
-            part[yy[sel], xx[sel]] = 1
-            rim = cv2.dilate(part, k1).astype(bool) & ~part.astype(bool)
-            ry, rx = np.nonzero(rim)
-            rim_px = (ry + rs.start) * w + (rx + cs.start)
-            measured = current[rim_px] > 0
-            ry, rx, rim_px = ry[measured], rx[measured], rim_px[measured]
-            dr, cos_r = plane_depth(nc, dc, rays[:, rim_px])
-            on = (dr > 0) & (np.abs(current[rim_px] - dr) <= cfg.rim_behind_rel_tol * np.maximum(dr, 1e-9))
-            if on.sum() < cfg.layout_min_rim_support_px:
-                continue
-            box = np.flatnonzero(current_hw[rs, cs].reshape(-1) > 0)
-            box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
-            if not _hides_little(nc, dc, box, current, rays, cfg):
-                continue
-            p_sel, d_sel = px[sel], dz[sel]
-            if cfg.layout_max_colour_diff > 0 and horizontal[int(k)]:
-                on_rim = np.zeros(hole.shape, bool)
-                on_rim[ry[on], rx[on]] = True
-                step = _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
-                if step > cfg.layout_max_colour_diff:
+            in_k = ok & (choice == k)
+            # a floor or ceiling takes each uniform region of the hole on its own: one hole can join the
+            # floor's continuation and a uniform wall standing on it, whose rim on the floor is all floor
+            split = cfg.layout_max_colour_diff > 0 and horizontal[int(k)]
+            for sel in ([in_k & (label_px == lab) for lab in np.unique(label_px[in_k])] if split else [in_k]):
+                if sel.sum() < min_area:
                     continue
-            accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
-            if accepted and keep.any():
-                new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
+                region = int(label_px[np.flatnonzero(sel)[0]] if split else label_px[0])
+                nc, dc = planes_cam[int(k)]
+                # support: depths on the hole's rim lie on this plane (a wall's edge with the ceiling, ...)
+                part = np.zeros(hole.shape, np.uint8)
+                part[yy[sel], xx[sel]] = 1
+                rim = cv2.dilate(part, k1).astype(bool) & ~part.astype(bool)
+                ry, rx = np.nonzero(rim)
+                rim_px = (ry + rs.start) * w + (rx + cs.start)
+                measured = current[rim_px] > 0
+                ry, rx, rim_px = ry[measured], rx[measured], rim_px[measured]
+                dr, cos_r = plane_depth(nc, dc, rays[:, rim_px])
+                on = (dr > 0) & (np.abs(current[rim_px] - dr) <= cfg.rim_behind_rel_tol * np.maximum(dr, 1e-9))
+                if on.sum() < cfg.layout_min_rim_support_px:
+                    continue
+                box = np.flatnonzero(current_hw[rs, cs].reshape(-1) > 0)
+                box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
+                if not _hides_little(nc, dc, box, current, rays, cfg):
+                    continue
+                p_sel, d_sel = px[sel], dz[sel]
+                if cfg.layout_max_colour_diff > 0 and horizontal[int(k)]:
+                    on_rim = np.zeros(hole.shape, bool)
+                    on_rim[ry[on], rx[on]] = True
+                    step = _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
+                    if step > cfg.layout_max_colour_diff:
+                        continue
+                accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
+                if accepted and keep.any():
+                    new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
     stats["layout"] = len(new)
     return new, stats
