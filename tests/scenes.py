@@ -91,6 +91,18 @@ def room_scene(seed: int = 0, size=(4.0, 3.0, 2.5), table: bool = True,
     return quads
 
 
+def fragment_plane_on(quad: Quad, shift_m: float, rng: np.random.Generator, n_points: int = 2000):
+    """A detected fragment plane of the quad's surface, moved by shift_m along its normal (towards the
+    cameras that see it), points too."""
+    from planarrecon_blender.core.detect.planes import FragmentPlane
+
+    a = rng.uniform(0.2, quad.size_u - 0.2, n_points)
+    b = rng.uniform(0.2, quad.size_v - 0.2, n_points)
+    pts = quad.origin + a[:, None] * quad.u_axis + b[:, None] * quad.v_axis + shift_m * quad.normal
+    return FragmentPlane(normal=quad.normal.copy(), offset=quad.offset - shift_m,
+                         points=pts.astype(np.float32), support=n_points)
+
+
 def intrinsics(width: int, height: int, hfov_deg: float = 65.0) -> np.ndarray:
     f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
     return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], float)

@@ -5,9 +5,8 @@ import pytest
 
 from planarrecon_blender.core.config import EdgeRefineConfig
 from planarrecon_blender.core.detect.edge_refine import prepare_colour_views, refine_wall_offsets
-from planarrecon_blender.core.detect.planes import FragmentPlane
 
-from .scenes import intrinsics, look_at, render, room_scene
+from .scenes import fragment_plane_on, intrinsics, look_at, render, room_scene
 
 W, H = 320, 240
 
@@ -26,15 +25,6 @@ def _face(quads, axis: int, sign: float, at: float):
     return next(q for q in quads if q.normal[axis] * sign > 0.99 and abs(q.origin[axis] - at) < 0.01)
 
 
-def _plane_on(quad, shift_m: float, rng, n_points: int = 2000) -> FragmentPlane:
-    """A fragment plane of the quad's surface, moved by shift_m towards the cameras (points too)."""
-    a = rng.uniform(0.2, quad.size_u - 0.2, n_points)
-    b = rng.uniform(0.2, quad.size_v - 0.2, n_points)
-    pts = quad.origin + a[:, None] * quad.u_axis + b[:, None] * quad.v_axis + shift_m * quad.normal
-    return FragmentPlane(normal=quad.normal.copy(), offset=quad.offset - shift_m,
-                         points=pts.astype(np.float32), support=n_points)
-
-
 def _scene(seed: int = 3):
     quads = room_scene(seed=seed, table=False, textureless_walls=True)
     return quads, _face(quads, 1, -1.0, 3.0), _face(quads, 2, 1.0, 0.0)   # back wall (normal -y), floor
@@ -44,7 +34,7 @@ def _scene(seed: int = 3):
 def test_a_textureless_wall_placed_off_moves_to_its_floor_edge(shift_m):
     quads, wall, floor = _scene()
     rng = np.random.default_rng(0)
-    planes = [_plane_on(wall, shift_m, rng), _plane_on(floor, 0.0, rng)]
+    planes = [fragment_plane_on(wall, shift_m, rng), fragment_plane_on(floor, 0.0, rng)]
     (moved, floor_out), (report, floor_report) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
     assert report.lines == 1                                 # the floor edge (the ceiling is out of view)
     assert abs(moved.offset - wall.offset) < 0.02, (moved.offset, wall.offset, report)
@@ -59,7 +49,7 @@ def test_a_wall_a_few_centimetres_off_is_never_moved_away(shift_m):
     peak's, below min_ratio of it, so the wall stays (or moves towards its surface)."""
     quads, wall, floor = _scene()
     rng = np.random.default_rng(2)
-    planes = [_plane_on(wall, shift_m, rng), _plane_on(floor, 0.0, rng)]
+    planes = [fragment_plane_on(wall, shift_m, rng), fragment_plane_on(floor, 0.0, rng)]
     (moved, _), _ = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
     assert abs(moved.offset - wall.offset) <= abs(shift_m) + 1e-6
 
@@ -67,7 +57,7 @@ def test_a_wall_a_few_centimetres_off_is_never_moved_away(shift_m):
 def test_a_wall_at_its_edge_stays():
     quads, wall, floor = _scene(seed=4)
     rng = np.random.default_rng(1)
-    planes = [_plane_on(wall, 0.0, rng), _plane_on(floor, 0.0, rng)]
+    planes = [fragment_plane_on(wall, 0.0, rng), fragment_plane_on(floor, 0.0, rng)]
     (moved, _), (report, _) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
     assert abs(moved.offset - wall.offset) < 0.01, report
     assert report.contrast_before >= EdgeRefineConfig().min_contrast   # the edge is there, and already met
@@ -78,7 +68,7 @@ def test_no_colour_step_no_move():
     quads, wall, floor = _scene()
     floor.texture = np.broadcast_to(wall.texture[0, 0], floor.texture.shape).copy()
     rng = np.random.default_rng(0)
-    planes = [_plane_on(wall, 0.15, rng), _plane_on(floor, 0.0, rng)]
+    planes = [fragment_plane_on(wall, 0.15, rng), fragment_plane_on(floor, 0.0, rng)]
     (moved, _), (report, _) = refine_wall_offsets(planes, _views(quads), EdgeRefineConfig())
     assert moved is planes[0] and report.shift_m == 0.0
 
@@ -86,10 +76,10 @@ def test_no_colour_step_no_move():
 def test_without_a_floor_or_when_skipped_the_wall_stays():
     quads, wall, floor = _scene()
     rng = np.random.default_rng(0)
-    off = _plane_on(wall, 0.15, rng)
+    off = fragment_plane_on(wall, 0.15, rng)
     views = _views(quads)
     (alone,), (report,) = refine_wall_offsets([off], views, EdgeRefineConfig())
     assert alone is off and report.lines == 0
-    planes = [off, _plane_on(floor, 0.0, rng)]
+    planes = [off, fragment_plane_on(floor, 0.0, rng)]
     (skipped, _), _ = refine_wall_offsets(planes, views, EdgeRefineConfig(), skip=[True, False])
     assert skipped is off

@@ -5,9 +5,8 @@ import pytest
 
 from planarrecon_blender.core.config import PhotoRefineConfig
 from planarrecon_blender.core.detect.photo_refine import prepare_views, refine_plane_offsets
-from planarrecon_blender.core.detect.planes import FragmentPlane
 
-from .scenes import intrinsics, look_at, render, room_scene
+from .scenes import fragment_plane_on, intrinsics, look_at, render, room_scene
 
 W, H = 320, 240
 
@@ -25,20 +24,11 @@ def _back_wall(quads):
     return next(q for q in quads if abs(q.normal[1]) > 0.99 and q.origin[1] > 2.9)
 
 
-def _plane_on(quad, shift_m: float, rng, n_points: int = 2000) -> FragmentPlane:
-    """A fragment plane of the quad's surface, moved by shift_m towards the cameras (points too)."""
-    a = rng.uniform(0.2, quad.size_u - 0.2, n_points)
-    b = rng.uniform(0.2, quad.size_v - 0.2, n_points)
-    pts = quad.origin + a[:, None] * quad.u_axis + b[:, None] * quad.v_axis + shift_m * quad.normal
-    return FragmentPlane(normal=quad.normal.copy(), offset=quad.offset - shift_m,
-                         points=pts.astype(np.float32), support=n_points)
-
-
 @pytest.mark.parametrize("shift_m", [0.15, -0.22, 0.06])
 def test_a_wall_placed_off_moves_back_onto_its_surface(shift_m):
     quads = room_scene(seed=3, table=False)
     wall = _back_wall(quads)
-    plane = _plane_on(wall, shift_m, np.random.default_rng(0))
+    plane = fragment_plane_on(wall, shift_m, np.random.default_rng(0))
     (moved,), (report,) = refine_plane_offsets([plane], _views(quads), PhotoRefineConfig())
     assert report.points >= 100
     assert abs(moved.offset - wall.offset) < 0.015, (moved.offset, wall.offset, report)
@@ -51,7 +41,7 @@ def test_a_wall_placed_off_moves_back_onto_its_surface(shift_m):
 def test_a_wall_in_the_right_place_stays():
     quads = room_scene(seed=4, table=False)
     wall = _back_wall(quads)
-    plane = _plane_on(wall, 0.0, np.random.default_rng(1))
+    plane = fragment_plane_on(wall, 0.0, np.random.default_rng(1))
     (moved,), (report,) = refine_plane_offsets([plane], _views(quads), PhotoRefineConfig())
     assert abs(moved.offset - wall.offset) < 0.01
     assert report.points >= 100
@@ -61,7 +51,7 @@ def test_a_textureless_wall_keeps_its_offset():
     """No texture, no evidence: the offset the stereo and layout gave stays (not a random move)."""
     quads = room_scene(seed=3, table=False, textureless_walls=True)
     wall = _back_wall(quads)
-    plane = _plane_on(wall, 0.15, np.random.default_rng(0))
+    plane = fragment_plane_on(wall, 0.15, np.random.default_rng(0))
     (moved,), (report,) = refine_plane_offsets([plane], _views(quads), PhotoRefineConfig())
     assert moved is plane
     assert report.shift_m == 0.0 and report.points == 0
@@ -70,7 +60,7 @@ def test_a_textureless_wall_keeps_its_offset():
 def test_a_plane_no_other_keyframe_sees_is_kept():
     quads = room_scene(seed=3, table=False)
     wall = _back_wall(quads)
-    plane = _plane_on(wall, 0.15, np.random.default_rng(0))
+    plane = fragment_plane_on(wall, 0.15, np.random.default_rng(0))
     (moved,), (report,) = refine_plane_offsets([plane], _views(quads, n_views=1), PhotoRefineConfig())
     assert moved is plane and report.shift_m == 0.0
 
@@ -92,7 +82,7 @@ def test_a_textureless_wall_is_not_pulled_onto_a_board_in_front_of_it(share):
     quads = room_scene(seed=3, table=False, textureless_walls=True)
     wall = _back_wall(quads)
     quads = _picture_in_front(quads, wall, 0.3, rng)
-    plane = _plane_on(wall, 0.0, np.random.default_rng(0), n_points=4000)
+    plane = fragment_plane_on(wall, 0.0, np.random.default_rng(0), n_points=4000)
     config = PhotoRefineConfig(min_textured_share=share)
     (moved,), (report,) = refine_plane_offsets([plane], _views(quads), config)
     if share > 0:
