@@ -198,7 +198,7 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                 if not _hides_little(nc, dc, box, current, rays, cfg):
                     continue
                 p_sel, d_sel = px[sel], dz[sel]
-                if cfg.layout_max_colour_diff > 0 and horizontal[int(k)]:
+                if split:                                    # the colour test of floors and ceilings
                     on_rim = np.zeros(hole.shape, bool)
                     on_rim[ry[on], rx[on]] = True
                     step = _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
