@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..config import EdgeRefineConfig
-from .photo_refine import GrayViews, _project, _sample
+from .photo_refine import GrayViews, _project, _sample, prepare_views
 from .planes import FragmentPlane
 
 
@@ -60,13 +60,8 @@ def prepare_colour_views(colors: list[np.ndarray], Ks: list[np.ndarray], poses_c
                          max_width_px: int) -> list[GrayViews]:
     """One GrayViews per RGB channel (images at most ``max_width_px`` wide, area-averaged, lightly
     blurred), sharing the scaled intrinsics and the poses."""
-    from .photo_refine import prepare_views
-
-    out = []
-    for ch in range(3):
-        out.append(prepare_views([np.ascontiguousarray(np.asarray(c)[..., ch]) for c in colors], Ks, poses_c2w,
-                                 max_width_px))
-    return out
+    return [prepare_views([np.ascontiguousarray(np.asarray(c)[..., ch]) for c in colors], Ks, poses_c2w, max_width_px)
+            for ch in range(3)]
 
 
 def _level_plane(planes: list[FragmentPlane], up: bool, min_cos: float, band_m: float) -> FragmentPlane | None:
