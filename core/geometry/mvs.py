@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from ..errors import InputError
 from .mvs_planar import (NeighbourView, PlanarFillConfig, apply_fills, colour_gain, cross_check_fills, propagate_fills,
                          propose_fills, segment_uniform_regions, snap_fill, wall_yaw_from_normals)
+from .mvs_ceiling import CeilingEdgeConfig, ceiling_from_wall_tops
 from .mvs_layout import layout_fills, layout_planes
 from .mvs_lines import wall_yaw_from_lines
 from .mvs_sweep import local_std, parabola_offset, pixel_rays, projection_terms, refine_argmin, sweep_costs
@@ -123,6 +124,8 @@ class MvsConfig:
     min_region_px: int = 12
     #: piecewise-planar densification of the holes (uniform-colour regions), core/geometry/mvs_planar.py
     planar_fill: PlanarFillConfig = field(default_factory=PlanarFillConfig)
+    #: the ceiling's height from the walls' top edges where the layout finds none (core/geometry/mvs_ceiling.py)
+    ceiling_edges: CeilingEdgeConfig = field(default_factory=CeilingEdgeConfig)
 
 
 @dataclass
@@ -702,7 +705,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if cfg.planar_fill.enabled:
         dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
                                          yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
-                                         cfg.planar_fill, cfg.room_planes, lent_depth)
+                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
@@ -724,11 +727,31 @@ def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
     return np.array(axes)
 
 
+def _ceiling_from_edges(room, colors, sparse, fills, refs, Ks_w, poses, rays_np, w: int,
+                        cfg: CeilingEdgeConfig) -> list[tuple[np.ndarray, float]]:
+    """The ceiling plane [(normal (0, 0, -1), offset = height)] from the top edges of the layout's walls
+    (core/geometry/mvs_ceiling.py), searched in the full-size keyframes; [] when unclear."""
+    walls = [(n_w, d_w) for n_w, d_w in room if abs(n_w[2]) < 0.1]
+    if not walls:
+        return []
+    images, Ks, points = {}, {}, {}
+    for r in refs:
+        images[r] = np.ascontiguousarray(colors[r])
+        scale = images[r].shape[1] / w
+        Ks[r] = np.diag([scale, scale, 1.0]) @ Ks_w[r]
+        depth = apply_fills(sparse[r], fills[r]).reshape(-1)
+        valid = depth > 0
+        points[r] = (poses[r][:3, :3] @ (rays_np[r][:, valid] * depth[valid])).T + poses[r][:3, 3]
+    height, _ = ceiling_from_wall_tops(walls, images, Ks, {r: poses[r] for r in refs}, points, cfg)
+    return [] if height is None else [(np.array([0.0, 0.0, -1.0]), float(height))]
+
+
 def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[int]], refs: list[int],
                  Ks_w: list[np.ndarray], poses: list[np.ndarray], rays: list[torch.Tensor],
                  yaw_deg: float | None, yaw_trusted: bool, h: int, w: int, min_d: float, max_d: float,
                  cfg: PlanarFillConfig, room_planes: tuple = (),
-                 lent_depth: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+                 lent_depth: dict[int, np.ndarray] | None = None,
+                 ceiling_cfg: CeilingEdgeConfig | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
@@ -786,9 +809,12 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
             pts.append((poses[r][:3, :3] @ cam).T + poses[r][:3, 3])
         room = layout_planes(fills, {r: poses[r] for r in refs}, axes_w, h * w, cfg,
                              points_w=np.concatenate(pts) if pts else None, known_planes_w=room_planes)
+        n_found = len(room)
+        if ceiling_cfg is not None and ceiling_cfg.enabled and not any(n_w[2] < -0.9 for n_w, _ in room):
+            room += _ceiling_from_edges(room, colors, sparse, fills, refs, Ks_w, poses, rays_np, w, ceiling_cfg)
         for r in refs:
             more, st = layout_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], poses[r], room,
-                                    cfg, min_depth_m=min_d, max_depth_m=max_d)
+                                    cfg, min_depth_m=min_d, max_depth_m=max_d, second=tuple(range(n_found, len(room))))
             fills[r] += more
             stats[r].update(st)
     first = {r: apply_fills(sparse[r], fills[r]) for r in refs}

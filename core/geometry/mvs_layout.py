@@ -118,23 +118,60 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
     return out
 
 
-def _colour_step(part: np.ndarray, on_rim: np.ndarray, rgb_crop: np.ndarray, ring_px: int) -> float:
-    """Largest channel difference (0-255) between the mean colour of the rim pixels that lie on the plane
-    (on_rim, (h, w) bool) and that of the hole's pixels (part, (h, w) bool) within ring_px of them: a
+#: a fill lies on a layout plane when their normals are this close (cos 5 deg)
+_SAME_PLANE_COS = math.cos(math.radians(5.0))
+
+
+def _colour_step(part: np.ndarray, on_plane: np.ndarray, rgb_crop: np.ndarray, ring_px: int, reach_px: int) -> float:
+    """Largest channel difference (0-255) between the mean colour of the pixels around the hole that lie on
+    the plane (on_plane, (h, w) bool, within reach_px of the hole) and that of the hole's pixels (part,
+    (h, w) bool) within ring_px of its border and within reach_px + ring_px of those plane pixels: a
     surface running on into the hole is continuous there, a different surface in front shows a step.
     Local, so the slow shading across a real floor or ceiling does not count."""
-    k = np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)
-    band = cv2.dilate(on_rim.astype(np.uint8), k).astype(bool) & part
-    if not band.any() or not on_rim.any():
+    if not on_plane.any():
         return 0.0
-    return float(np.abs(rgb_crop[band].mean(0) - rgb_crop[on_rim].mean(0)).max())
+    near = cv2.dilate(on_plane.astype(np.uint8), _square(reach_px + ring_px)).astype(bool)
+    border = part & ~cv2.erode(part.astype(np.uint8), _square(ring_px), borderType=cv2.BORDER_CONSTANT,
+                               borderValue=0).astype(bool)
+    band = near & border
+    if not band.any():
+        return 0.0
+    return float(np.abs(rgb_crop[band].mean(0) - rgb_crop[on_plane].mean(0)).max())
+
+
+def _square(radius_px: int) -> np.ndarray:
+    return np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+
+
+def _colour_step_on_plane(part: np.ndarray, rs: slice, cs: slice, nc: np.ndarray, dc: float, current: np.ndarray,
+                          fill_normal: np.ndarray, rays: np.ndarray, rgb: np.ndarray, w: int,
+                          cfg: PlanarFillConfig) -> float:
+    """_colour_step of a hole's part (crop (rs, cs) of the image, (h', w') uint8) against the pixels within
+    cfg.layout_colour_rim_px around it whose depth (current, (h*w,)) lies on the plane (camera frame
+    nc . X + dc = 0); a fill's pixels count only when the fill lies on this plane: near the line where a
+    wall meets the ceiling, the wall's own fill is within the depth tolerance too."""
+    reach = cfg.layout_colour_rim_px
+    around = cv2.dilate(part, _square(reach)).astype(bool) & ~part.astype(bool)
+    ay, ax = np.nonzero(around)
+    a_px = (ay + rs.start) * w + (ax + cs.start)
+    d_cur = current[a_px]
+    da, _ = plane_depth(nc, dc, rays[:, a_px])
+    on = (d_cur > 0) & (da > 0) & (np.abs(d_cur - da) <= cfg.rim_behind_rel_tol * np.maximum(da, 1e-9))
+    n_fill = fill_normal[a_px]
+    on &= ~n_fill.any(1) | (np.abs(n_fill @ nc) >= _SAME_PLANE_COS)
+    on_plane = np.zeros(part.shape, bool)
+    on_plane[ay[on], ax[on]] = True
+    return _colour_step(part.astype(bool), on_plane, rgb[rs, cs].astype(np.float32), cfg.support_ring_px, reach)
 
 
 def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: np.ndarray, rays: np.ndarray,
                  views: list[NeighbourView], pose: np.ndarray, planes_w: list[tuple[np.ndarray, float]],
-                 cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float) -> tuple[list[Fill], dict]:
+                 cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float,
+                 second: tuple[int, ...] = ()) -> tuple[list[Fill], dict]:
     """Fills from the room's bounding planes (layout_planes) for the remaining holes of one keyframe's
-    uniform regions (labels > 0, no stereo depth, no fill yet). Returns (new fills, stats)."""
+    uniform regions (labels > 0, no stereo depth, no fill yet). The planes listed in ``second`` (indices
+    into planes_w) are tested after the others' fills are in place: a ceiling found from the walls' top
+    edges (core/geometry/mvs_ceiling.py) has those walls' fills for its rim. Returns (new fills, stats)."""
     h, w = depth.shape
     stats = {"layout_planes": len(planes_w), "layout": 0}
     if not planes_w:
@@ -142,8 +179,10 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     R, t = pose[:3, :3], pose[:3, 3]
     planes_cam = [(R.T @ n, float(d + n @ t)) for n, d in planes_w]  # n_c = R^T n_w, d_c = d_w + n_w . t
     current = depth.reshape(-1).astype(np.float64).copy()
+    fill_normal = np.zeros((h * w, 3))  # the normal (camera frame) of the fill a pixel's depth comes from
     for f in fills:
         current[f.pixels] = f.depth_m
+        fill_normal[f.pixels] = f.normal_cam
     holes = (labels.reshape(-1) > 0) & (current <= 0)
     n, comp, cstats, _ = cv2.connectedComponentsWithStats(holes.reshape(h, w).astype(np.uint8), connectivity=4)
     min_area = max(1.0, cfg.min_region_fraction * h * w)
@@ -153,11 +192,11 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     current_hw = current.reshape(h, w)
     # floors and ceilings get the colour test below
     horizontal = [abs(float(n_w[2])) > 0.9 for n_w, _ in planes_w]
-    new: list[Fill] = []
+    parts = []  # (plane, crop rows, crop cols, hole pixels' crop coordinates, their pixels and depths, region)
     for c in range(1, n):
         if cstats[c, cv2.CC_STAT_AREA] < min_area:
             continue
-        rs, cs = _crop(*cstats[c, :4], 2 * ring + 2, h, w)
+        rs, cs = _crop(*cstats[c, :4], max(2 * ring, cfg.layout_colour_rim_px) + 2, h, w)
         hole = comp[rs, cs] == c
         yy, xx = np.nonzero(hole)
         px = (yy + rs.start) * w + (xx + cs.start)
@@ -180,32 +219,38 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                 if sel.sum() < min_area:
                     continue
                 region = int(label_px[np.flatnonzero(sel)[0]] if split else label_px[0])
-                nc, dc = planes_cam[int(k)]
-                # support: depths on the hole's rim lie on this plane (a wall's edge with the ceiling, ...)
-                part = np.zeros(hole.shape, np.uint8)
-                part[yy[sel], xx[sel]] = 1
-                rim = cv2.dilate(part, k1).astype(bool) & ~part.astype(bool)
-                ry, rx = np.nonzero(rim)
-                rim_px = (ry + rs.start) * w + (rx + cs.start)
-                measured = current[rim_px] > 0
-                ry, rx, rim_px = ry[measured], rx[measured], rim_px[measured]
-                dr, cos_r = plane_depth(nc, dc, rays[:, rim_px])
-                on = (dr > 0) & (np.abs(current[rim_px] - dr) <= cfg.rim_behind_rel_tol * np.maximum(dr, 1e-9))
-                if on.sum() < cfg.layout_min_rim_support_px:
-                    continue
-                box = np.flatnonzero(current_hw[rs, cs].reshape(-1) > 0)
-                box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
-                if not _hides_little(nc, dc, box, current, rays, cfg):
-                    continue
-                p_sel, d_sel = px[sel], dz[sel]
-                if split:                                    # the colour test of floors and ceilings
-                    on_rim = np.zeros(hole.shape, bool)
-                    on_rim[ry[on], rx[on]] = True
-                    step = _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
-                    if step > cfg.layout_max_colour_diff:
-                        continue
-                accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
-                if accepted and keep.any():
-                    new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
+                parts.append((int(k), rs, cs, yy[sel], xx[sel], px[sel], dz[sel], region, split))
+    new: list[Fill] = []
+    for later in (False, True):
+        if later:   # the planes tested after the others: their rims are the other planes' new fills
+            for f in new:
+                current[f.pixels] = f.depth_m
+                fill_normal[f.pixels] = f.normal_cam
+        for k, rs, cs, ys, xs, p_sel, d_sel, region, split in parts:
+            if (k in second) != later:
+                continue
+            nc, dc = planes_cam[k]
+            # support: depths on the hole's rim lie on this plane (a wall's edge with the ceiling, ...)
+            part = np.zeros((rs.stop - rs.start, cs.stop - cs.start), np.uint8)
+            part[ys, xs] = 1
+            rim = cv2.dilate(part, k1).astype(bool) & ~part.astype(bool)
+            ry, rx = np.nonzero(rim)
+            rim_px = (ry + rs.start) * w + (rx + cs.start)
+            measured = current[rim_px] > 0
+            rim_px = rim_px[measured]
+            dr, _ = plane_depth(nc, dc, rays[:, rim_px])
+            on = (dr > 0) & (np.abs(current[rim_px] - dr) <= cfg.rim_behind_rel_tol * np.maximum(dr, 1e-9))
+            if on.sum() < cfg.layout_min_rim_support_px:
+                continue
+            box = np.flatnonzero(current_hw[rs, cs].reshape(-1) > 0)
+            box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
+            if not _hides_little(nc, dc, box, current, rays, cfg):
+                continue
+            if split and _colour_step_on_plane(part, rs, cs, nc, dc, current, fill_normal, rays, rgb, w, cfg) \
+                    > cfg.layout_max_colour_diff:         # the colour test of floors and ceilings
+                continue
+            accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
+            if accepted and keep.any():
+                new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
     stats["layout"] = len(new)
     return new, stats

@@ -1,0 +1,116 @@
+"""The ceiling's height from the walls' top edges (core/geometry/mvs_ceiling.py), and the layout fill of
+a ceiling strip whose rim is the walls' new fills (mvs_layout.layout_fills, ``second``)."""
+
+import numpy as np
+
+from planarrecon_blender.core.geometry.mvs_ceiling import CeilingEdgeConfig, ceiling_from_wall_tops
+
+WALL_RGB = (200, 190, 180)
+FLOOR_RGB = (120, 100, 80)
+H, W, F = 240, 320, 230.0
+K = np.array([[F, 0.0, W / 2], [0.0, F, H / 2], [0.0, 0.0, 1.0]])
+# the room: floor z = 0, far wall y = 4, side walls x = +-3 (world n . X + d = 0, n towards the camera)
+WALLS = [(np.array([0.0, -1.0, 0.0]), 4.0), (np.array([-1.0, 0.0, 0.0]), 3.0), (np.array([1.0, 0.0, 0.0]), 3.0)]
+
+
+def _pose(x: float, yaw_deg: float) -> np.ndarray:
+    """Camera at (x, 0, 1.5) looking level along +y turned by yaw_deg about z (OpenCV axes)."""
+    a = np.radians(yaw_deg)
+    fwd = np.array([np.sin(a), np.cos(a), 0.0])
+    right = np.array([np.cos(a), -np.sin(a), 0.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, [0.0, 0.0, -1.0], fwd], 1)
+    pose[:3, 3] = [x, 0.0, 1.5]
+    return pose
+
+
+def _render(pose: np.ndarray, ceiling_m: float, ceiling_rgb) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb (H, W, 3) uint8, world points (H*W, 3), plane index per pixel (0 floor, 1 ceiling, 2.. walls))."""
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    rays_c = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rays_w = (pose[:3, :3] @ rays_c).T
+    c = pose[:3, 3]
+    planes = [(np.array([0.0, 0.0, 1.0]), 0.0), (np.array([0.0, 0.0, -1.0]), ceiling_m)] + WALLS
+    t = np.full((len(planes), H * W), np.inf)
+    for k, (n, d) in enumerate(planes):
+        den = rays_w @ n
+        tk = -(n @ c + d) / np.where(np.abs(den) > 1e-9, den, np.nan)
+        t[k] = np.where(np.isfinite(tk) & (tk > 0), tk, np.inf)
+    which = np.argmin(t, 0)
+    points = c + rays_w * t[which, np.arange(H * W)][:, None]
+    colours = np.array([FLOOR_RGB, ceiling_rgb] + [WALL_RGB] * len(WALLS), np.uint8)
+    return colours[which].reshape(H, W, 3), points, which
+
+
+def _scene(ceiling_m: float, ceiling_rgb):
+    images, Ks, poses, points = {}, {}, {}, {}
+    for i, (x, yaw) in enumerate([(-0.5, -10.0), (0.0, 0.0), (0.5, 12.0)]):
+        poses[i] = _pose(x, yaw)
+        images[i], pts, which = _render(poses[i], ceiling_m, ceiling_rgb)
+        points[i] = pts[which >= 2]          # depth on the walls only (a textureless ceiling has none)
+        Ks[i] = K
+    return images, Ks, poses, points
+
+
+def test_ceiling_height_from_the_walls_top_edges():
+    """Uniform walls under a brighter uniform ceiling at 2.70 m: found within 2 cm."""
+    images, Ks, poses, points = _scene(2.70, (235, 235, 235))
+    height, stats = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
+    assert height is not None, stats
+    assert abs(height - 2.70) < 0.02, height
+    assert stats["ceiling_walls"] >= 3
+
+
+def test_no_ceiling_without_an_edge():
+    """Ceiling and walls of one colour: no edge, no height (the layout then has no ceiling, as before)."""
+    images, Ks, poses, points = _scene(2.70, WALL_RGB)
+    height, _ = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
+    assert height is None
+
+
+def test_the_ceiling_is_not_below_the_walls_seen():
+    """A wall seen up to 2.9 m (its depths) rules out a ceiling edge below that: a brighter band painted
+    across the walls at 2.2-2.9 m (an edge at 2.2 m) under a ceiling of the band's colour is no ceiling."""
+    images, Ks, poses, points = _scene(2.90, (235, 235, 235))
+    for i in images:  # paint the band: wall pixels between 2.2 and 2.9 m
+        _, pts, which = _render(poses[i], 2.90, (235, 235, 235))
+        band = (which >= 2) & (pts[:, 2] > 2.2)
+        images[i].reshape(-1, 3)[band] = (235, 235, 235)
+    height, _ = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
+    assert height is None or height > 2.85
+
+
+def test_layout_fills_the_ceiling_strip_after_the_walls():
+    """A far wall and the ceiling strip above it, one hole of one uniform region with no depth but a
+    floor line: the wall takes the wall part (its rim: the floor's depths at its foot). The ceiling part's
+    rim is the wall part: with the ceiling tested second it has the wall's new fill for support and is
+    filled; tested together with the wall it has no depth on its rim and stays a hole."""
+    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
+    from planarrecon_blender.core.geometry.mvs_planar import NeighbourView, PlanarFillConfig
+
+    pose = _pose(0.0, 0.0)
+    rgb, pts, which = _render(pose, 2.70, (235, 235, 235))
+    rgb[:] = WALL_RGB                                      # one uniform region: walls and ceiling alike
+    rgb.reshape(-1, 3)[which == 0] = FLOOR_RGB
+    z_cam = ((pts - pose[:3, 3]) @ pose[:3, :3])[:, 2]
+    depth = np.where(which == 0, z_cam, 0.0).reshape(H, W).astype(np.float32)   # stereo on the floor only
+    labels = np.where(which == 0, 0, 1).reshape(H, W).astype(np.int32)
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    src_from_ref = np.eye(4)
+    src_from_ref[0, 3] = -0.05
+    views = [NeighbourView(rgb.astype(np.float32), np.zeros((H, W), np.float32), K, src_from_ref,
+                           np.ones(3, np.float32))]
+    planes = WALLS + [(np.array([0.0, 0.0, -1.0]), 2.70)]
+    ceiling = len(planes) - 1
+    filled = {}
+    for second in ((), (ceiling,)):
+        fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, planes, PlanarFillConfig(),
+                                min_depth_m=0.3, max_depth_m=8.0, second=second)
+        on_ceiling = [f for f in fills if f.normal_cam @ (pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])) < -0.9]
+        filled[second] = (sum(len(f.pixels) for f in fills), np.concatenate([f.pixels for f in on_ceiling])
+                          if on_ceiling else np.zeros(0, int))
+    assert filled[()][0] > 1000 and len(filled[()][1]) == 0          # the walls, not the ceiling
+    ceiling_px = filled[(ceiling,)][1]
+    assert len(ceiling_px) > 500
+    assert np.mean(which[ceiling_px] == 1) > 0.95                    # and those pixels are the ceiling's
