@@ -68,16 +68,28 @@ def test_no_ceiling_without_an_edge():
     assert height is None
 
 
-def test_the_ceiling_is_not_below_the_walls_seen():
-    """A wall seen up to 2.9 m (its depths) rules out a ceiling edge below that: a brighter band painted
-    across the walls at 2.2-2.9 m (an edge at 2.2 m) under a ceiling of the band's colour is no ceiling."""
-    images, Ks, poses, points = _scene(2.90, (235, 235, 235))
-    for i in images:  # paint the band: wall pixels between 2.2 and 2.9 m
-        _, pts, which = _render(poses[i], 2.90, (235, 235, 235))
-        band = (which >= 2) & (pts[:, 2] > 2.2)
-        images[i].reshape(-1, 3)[band] = (235, 235, 235)
+def test_a_door_top_is_not_the_ceiling():
+    """A dark door 1 m wide and 2.1 m high in the far wall (4 m wide seen, 6 m in all) and a dark picture
+    band on a side wall: their tops are strong edges along less than half of their walls, so the median
+    along each line ignores them and the ceiling at 2.70 m is found."""
+    images, Ks, poses, points = _scene(2.70, (225, 225, 225))
+    for i in images:
+        _, pts, which = _render(poses[i], 2.70, (225, 225, 225))
+        door = (which == 2) & (np.abs(pts[:, 0] - 0.3) < 0.5) & (pts[:, 2] < 2.1)
+        picture = (which == 3) & (pts[:, 1] > 1.0) & (pts[:, 1] < 2.0) & (pts[:, 2] > 1.2) & (pts[:, 2] < 2.2)
+        images[i].reshape(-1, 3)[door | picture] = (60, 40, 30)
+    height, stats = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
+    assert height is not None and abs(height - 2.70) < 0.02, (height, stats)
+
+
+def test_furniture_tops_near_eye_height_are_not_searched():
+    """An edge all along the walls 0.45 m above the cameras (the top of furniture seen against them, or
+    a low band) is below the search range; with no other edge there is no ceiling."""
+    images, Ks, poses, points = _scene(1.95, (235, 235, 235))
     height, _ = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
-    assert height is None or height > 2.85
+    assert height is None
+    assert ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig(min_above_camera_m=0.3))[0] \
+        is not None
 
 
 def test_layout_fills_the_ceiling_strip_after_the_walls():

@@ -5,18 +5,21 @@ above the far walls, often too thin for a region of its own: the layout then has
 the rays above the walls run on to the walls behind them. The line where a wall meets the ceiling is
 still a clear colour edge in the images (the ceiling's shade differs from the wall's), and it lies at
 the same height on every wall. Per keyframe and per layout wall seen in it (its depths on the wall's
-plane give the wall's extent along itself and the highest point seen on it), the line of the wall at
+plane give the wall's extent along itself), the line of the wall at
 each candidate height is projected into the keyframe and the colour step across it measured (median
 along the line of the difference between the pixels just above and just below); the curves of all the
 walls and keyframes are averaged. The ceiling is the height of the strongest step when it is clear
-(a minimum contrast, well above the curve's typical level) and the wall below the edge has the colour
-of the wall farther down (not a door's or a picture's top).
+(a minimum contrast, well above the curve's typical level). The median along each line keeps out
+what spans less than half a wall (a door's, a window's or a picture's top); the search starts well
+above the cameras, held at eye height, so that the top of furniture seen against a wall (a bookshelf,
+1.8-2 m) does not pass for the ceiling.
 
 Units: metres, world z up; poses camera-to-world with OpenCV camera axes; pixel centres at +0.5.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +34,8 @@ class CeilingEdgeConfig:
     #: search at all (only used when the layout found no ceiling)
     enabled: bool = True
     #: candidate heights from the highest camera + min_above_camera_m to + max_above_camera_m, step_m apart
-    min_above_camera_m: float = 0.3
+    #: (cameras at eye height, 1.4-1.7 m, under ceilings of 2.3 m and more)
+    min_above_camera_m: float = 0.6
     max_above_camera_m: float = 2.5
     step_m: float = 0.01
     #: points along each wall's line every line_step_m; a wall counts in a keyframe with at least
@@ -43,18 +47,15 @@ class CeilingEdgeConfig:
     wall_rel_tol: float = 0.04
     #: the step is measured between pixels this far above and below the projected line
     edge_offset_px: float = 2.0
-    #: the wall just below the edge against the wall this far farther down
-    below_m: float = 0.15
-    max_wall_colour_diff: float = 30.0
-    min_same_share: float = 0.5
     #: the peak: at least min_contrast, and min_ratio times the median of the curve
-    min_contrast: float = 40.0
-    min_ratio: float = 2.5
+    min_contrast: float = 25.0
+    min_ratio: float = 5.0
 
 
 def _wall_curve(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.ndarray, offset_w: float,
                 wall_points_w: np.ndarray, heights_m: np.ndarray, cfg: CeilingEdgeConfig):
-    """(contrast (Z,), same (Z,) bool, counted (Z,) bool) of one wall in one keyframe at each height."""
+    """(contrast (Z,), counted (Z,) bool) of one wall's line in one keyframe at each height: the sum over
+    RGB of the median step across the projected line (0 where fewer than min_samples points are inside)."""
     n = np.array([normal_w[0], normal_w[1], 0.0])
     n /= np.linalg.norm(n)
     along = np.cross(n, [0.0, 0.0, 1.0])
@@ -75,33 +76,24 @@ def _wall_curve(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.n
         zs = np.where(z > 0.1, z, 1.0)
         return np.stack([p[:, 0] / zs, p[:, 1] / zs], 1), z > 0.1
 
-    uv, front = project(line)
+    uv, ok = project(line)
     uv_up, _ = project(line + np.array([0.0, 0.0, 0.02]))
-    uv_below, front_b = project(line - np.array([0.0, 0.0, cfg.below_m]))
     up = uv_up - uv
     up /= np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-9)
-    m = cfg.edge_offset_px + 1.0
     above_uv, under_uv = uv + cfg.edge_offset_px * up, uv - cfg.edge_offset_px * up
-    ok = front & front_b
-    for q in (above_uv, under_uv, uv_below):
+    m = cfg.edge_offset_px + 1.0
+    for q in (above_uv, under_uv):
         ok &= (q[:, 0] >= m) & (q[:, 0] <= w - m) & (q[:, 1] >= m) & (q[:, 1] <= h - m)
     img = rgb.astype(np.float32)
-    above = _bilinear_rgb(img, above_uv[:, 0], above_uv[:, 1])
-    under = _bilinear_rgb(img, under_uv[:, 0], under_uv[:, 1])
-    lower = _bilinear_rgb(img, uv_below[:, 0], uv_below[:, 1])
+    step = _bilinear_rgb(img, above_uv[:, 0], above_uv[:, 1]) - _bilinear_rgb(img, under_uv[:, 0], under_uv[:, 1])
     Z, T = line.shape[:2]
     ok = ok.reshape(Z, T)
     counted = ok.sum(1) >= cfg.min_samples
-    step = np.where(ok[..., None], (above - under).reshape(Z, T, 3), np.nan)
-    same = np.where(ok[..., None], (under - lower).reshape(Z, T, 3), np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            contrast = np.abs(np.nanmedian(step, axis=1)).sum(1)
-            wall_diff = np.abs(np.nanmedian(same, axis=1)).sum(1)
-    contrast = np.where(counted, contrast, 0.0)
-    return contrast, counted & (wall_diff <= cfg.max_wall_colour_diff), counted
+    step = np.where(ok[..., None], step.reshape(Z, T, 3), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN rows: heights whose line is outside
+        contrast = np.abs(np.nanmedian(step, axis=1)).sum(1)
+    return np.where(counted, contrast, 0.0), counted
 
 
 def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict[int, np.ndarray],
@@ -110,17 +102,16 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
     """The ceiling's height (world z, metres) from the walls' top edges, or None when unclear.
 
     walls_w: the layout's walls (world normal, offset); images: per keyframe its RGB image (uint8) and
-    Ks its intrinsics for that image; points_w: per keyframe the world points of its depths (N, 3).
-    Returns (height or None, stats with the peak's contrast, ratio and same-colour share)."""
+    Ks its intrinsics for that image; points_w: per keyframe the world points of its depths (N, 3), which
+    give each wall's extent along itself. Returns (height or None, stats: the walls' lines measured, the
+    peak's contrast and its ratio to the curve's median)."""
     stats = {"ceiling_walls": 0, "ceiling_contrast": 0.0}
     if not cfg.enabled or not walls_w or not poses:
         return None, stats
     cam_top = max(float(p[2, 3]) for p in poses.values())
     heights = np.arange(cam_top + cfg.min_above_camera_m, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
     total = np.zeros(len(heights))
-    same = np.zeros(len(heights))
     count = np.zeros(len(heights))
-    highest_seen = -np.inf
     for r, pose in poses.items():
         pts = points_w.get(r)
         if pts is None or len(pts) == 0:
@@ -130,26 +121,18 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
             on = np.abs(pts @ n_w + d_w) <= cfg.wall_rel_tol * dist
             if on.sum() < cfg.min_wall_px:
                 continue
-            highest_seen = max(highest_seen, float(np.percentile(pts[on, 2], 99.0)))
             res = _wall_curve(images[r], Ks[r], pose, n_w, d_w, pts[on], heights, cfg)
             if res is None:
                 continue
-            c, s, counted = res
-            total += c
-            same += s
-            count += counted
+            total += res[0]
+            count += res[1]
             stats["ceiling_walls"] += 1
     if not count.any():
         return None, stats
     contrast = total / np.maximum(count, 1)
-    share = same / np.maximum(count, 1)
-    contrast[heights < highest_seen - 0.05] = 0.0          # the ceiling is not below a wall seen under it
+    typical = float(np.median(contrast[count > 0]))
     k = int(np.argmax(contrast))
-    seen = count > 0
-    typical = float(np.median(contrast[seen]))
-    stats.update(ceiling_contrast=float(contrast[k]), ceiling_ratio=float(contrast[k] / max(typical, 1.0)),
-                 ceiling_same_share=float(share[k]))
-    if not (0 < k < len(heights) - 1 and contrast[k] >= cfg.min_contrast
-            and contrast[k] >= cfg.min_ratio * typical and share[k] >= cfg.min_same_share):
+    stats.update(ceiling_contrast=float(contrast[k]), ceiling_ratio=float(contrast[k] / max(typical, 1.0)))
+    if not (0 < k < len(heights) - 1 and contrast[k] >= cfg.min_contrast and contrast[k] >= cfg.min_ratio * typical):
         return None, stats
     return float(heights[k]), stats
