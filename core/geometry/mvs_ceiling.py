@@ -5,14 +5,14 @@ above the far walls, often too thin for a region of its own: the layout then has
 the rays above the walls run on to the walls behind them. The line where a wall meets the ceiling is
 still a clear colour edge in the images (the ceiling's shade differs from the wall's), and it lies at
 the same height on every wall. Per keyframe and per layout wall seen in it (its depths on the wall's
-plane give the wall's extent along itself), the line of the wall at
-each candidate height is projected into the keyframe and the colour step across it measured (median
-along the line of the difference between the pixels just above and just below); the curves of all the
-walls and keyframes are averaged. The ceiling is the height of the strongest step when it is clear
-(a minimum contrast, well above the curve's typical level). The median along each line keeps out
-what spans less than half a wall (a door's, a window's or a picture's top); the search starts well
-above the cameras, held at eye height, so that the top of furniture seen against a wall (a bookshelf,
-1.8-2 m) does not pass for the ceiling.
+plane give the wall's extent along itself), the line of the wall at each candidate height is projected
+into the keyframe and the colour step across it measured (median along the line of the difference
+between the pixels just above and just below it, so that what spans less than half the wall, a door's
+or a picture's top, does not count); the curves of all the walls and keyframes are averaged. The
+ceiling is the highest height with a clear step (a local maximum of the curve, of a minimum contrast
+and well above the curve's typical level): the tops of windows that span much of a wall are clear
+steps too, but lower. The search starts well above the cameras, held at eye height, so that the top of
+furniture seen against a wall (a bookshelf, 1.8-2 m) does not pass for the ceiling.
 
 Units: metres, world z up; poses camera-to-world with OpenCV camera axes; pixel centres at +0.5.
 """
@@ -131,8 +131,13 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
         return None, stats
     contrast = total / np.maximum(count, 1)
     typical = float(np.median(contrast[count > 0]))
-    k = int(np.argmax(contrast))
+    # the highest clear peak: window and door tops spanning much of a wall are strong edges too, but
+    # below the ceiling (above the ceiling's line the walls' lines fall on the ceiling itself)
+    inner = np.arange(1, len(heights) - 1)
+    peak = (contrast[inner] >= contrast[inner - 1]) & (contrast[inner] >= contrast[inner + 1]) \
+        & (contrast[inner] >= max(cfg.min_contrast, cfg.min_ratio * typical))
+    k = int(inner[peak].max()) if peak.any() else int(np.argmax(contrast))
     stats.update(ceiling_contrast=float(contrast[k]), ceiling_ratio=float(contrast[k] / max(typical, 1.0)))
-    if not (0 < k < len(heights) - 1 and contrast[k] >= cfg.min_contrast and contrast[k] >= cfg.min_ratio * typical):
+    if not peak.any():
         return None, stats
     return float(heights[k]), stats
