@@ -535,26 +535,6 @@ def test_layout_floor_does_not_run_on_behind_a_uniform_wall(colour_test):
         assert filled["grey wall"] > 500
 
 
-def test_layout_floor_colour_test_looks_past_a_contact_shadow():
-    """A grey wall standing on the floor darkens the floor along its foot to its own shade (two rows next
-    to the hole, as ambient occlusion renders it): right at the edge the colour goes on without a step,
-    but a few pixels out the floor is its own colour, so the wall is not filled with the floor behind it;
-    with the colour taken only from the rim's first pixels (layout_colour_rim_px = support_ring_px) it is."""
-    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
-    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
-
-    grey = (130, 125, 120)
-    floor = np.array([grey, grey] + [(200, 190, 180)] * 10)
-    filled = {}
-    for reach in (PlanarFillConfig().layout_colour_rim_px, PlanarFillConfig().support_ring_px):
-        depth, labels, rgb, rays, views, pose = _layout_keyframe(grey, floor)
-        fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, [(np.array([0.0, 0.0, 1.0]), 0.0)],
-                                PlanarFillConfig(layout_colour_rim_px=reach), min_depth_m=0.3, max_depth_m=6.0)
-        filled[reach] = sum(len(f.pixels) for f in fills)
-    assert filled[PlanarFillConfig().layout_colour_rim_px] == 0
-    assert filled[PlanarFillConfig().support_ring_px] > 500
-
-
 def test_layout_floor_colour_test_is_local_to_the_rim():
     """A shaded floor (dark near the camera, brighter towards the hole, as under a window or a lamp)
     runs on into a hole of the colour it has at the hole's rim: filled, although that colour is far

@@ -122,46 +122,40 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
 _SAME_PLANE_COS = math.cos(math.radians(5.0))
 
 
-def _colour_step(part: np.ndarray, on_plane: np.ndarray, rgb_crop: np.ndarray, ring_px: int, reach_px: int) -> float:
-    """Largest channel difference (0-255) between the mean colour of the pixels around the hole that lie on
-    the plane (on_plane, (h, w) bool, within reach_px of the hole) and that of the hole's pixels (part,
-    (h, w) bool) within ring_px of its border and within reach_px + ring_px of those plane pixels: a
+def _colour_step(part: np.ndarray, on_rim: np.ndarray, rgb_crop: np.ndarray, ring_px: int) -> float:
+    """Largest channel difference (0-255) between the mean colour of the rim pixels that lie on the plane
+    (on_rim, (h, w) bool) and that of the hole's pixels (part, (h, w) bool) within ring_px of them: a
     surface running on into the hole is continuous there, a different surface in front shows a step.
     Local, so the slow shading across a real floor or ceiling does not count."""
-    if not on_plane.any():
+    k = np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)
+    band = cv2.dilate(on_rim.astype(np.uint8), k).astype(bool) & part
+    if not band.any() or not on_rim.any():
         return 0.0
-    near = cv2.dilate(on_plane.astype(np.uint8), _square(reach_px + ring_px)).astype(bool)
-    border = part & ~cv2.erode(part.astype(np.uint8), _square(ring_px), borderType=cv2.BORDER_CONSTANT,
-                               borderValue=0).astype(bool)
-    band = near & border
-    if not band.any():
-        return 0.0
-    return float(np.abs(rgb_crop[band].mean(0) - rgb_crop[on_plane].mean(0)).max())
-
-
-def _square(radius_px: int) -> np.ndarray:
-    return np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    return float(np.abs(rgb_crop[band].mean(0) - rgb_crop[on_rim].mean(0)).max())
 
 
 def _colour_step_on_plane(part: np.ndarray, rs: slice, cs: slice, nc: np.ndarray, dc: float, current: np.ndarray,
                           fill_normal: np.ndarray, rays: np.ndarray, rgb: np.ndarray, w: int,
-                          cfg: PlanarFillConfig) -> float:
-    """_colour_step of a hole's part (crop (rs, cs) of the image, (h', w') uint8) against the pixels within
-    cfg.layout_colour_rim_px around it whose depth (current, (h*w,)) lies on the plane (camera frame
-    nc . X + dc = 0); a fill's pixels count only when the fill lies on this plane: near the line where a
-    wall meets the ceiling, the wall's own fill is within the depth tolerance too."""
-    reach = cfg.layout_colour_rim_px
-    around = cv2.dilate(part, _square(reach)).astype(bool) & ~part.astype(bool)
+                          cfg: PlanarFillConfig, same_plane_only: bool) -> float:
+    """_colour_step of a hole's part (crop (rs, cs) of the image, (h', w') uint8) against its rim pixels
+    (cfg.support_ring_px around it) whose depth (current, (h*w,)) lies on the plane (camera frame
+    nc . X + dc = 0). With ``same_plane_only`` a fill's pixels count only when the fill lies on this plane
+    (fill_normal: per pixel the normal of the fill its depth comes from, 0 for stereo): the rim of a
+    ceiling strip found from the walls' top edges is those walls' fills, which meet the ceiling there
+    and so lie within the depth tolerance of it."""
+    ring = cfg.support_ring_px
+    around = cv2.dilate(part, np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)).astype(bool) & ~part.astype(bool)
     ay, ax = np.nonzero(around)
     a_px = (ay + rs.start) * w + (ax + cs.start)
     d_cur = current[a_px]
     da, _ = plane_depth(nc, dc, rays[:, a_px])
     on = (d_cur > 0) & (da > 0) & (np.abs(d_cur - da) <= cfg.rim_behind_rel_tol * np.maximum(da, 1e-9))
-    n_fill = fill_normal[a_px]
-    on &= ~n_fill.any(1) | (np.abs(n_fill @ nc) >= _SAME_PLANE_COS)
-    on_plane = np.zeros(part.shape, bool)
-    on_plane[ay[on], ax[on]] = True
-    return _colour_step(part.astype(bool), on_plane, rgb[rs, cs].astype(np.float32), cfg.support_ring_px, reach)
+    if same_plane_only:
+        n_fill = fill_normal[a_px]
+        on &= ~n_fill.any(1) | (np.abs(n_fill @ nc) >= _SAME_PLANE_COS)
+    on_rim = np.zeros(part.shape, bool)
+    on_rim[ay[on], ax[on]] = True
+    return _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
 
 
 def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: np.ndarray, rays: np.ndarray,
@@ -196,7 +190,7 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     for c in range(1, n):
         if cstats[c, cv2.CC_STAT_AREA] < min_area:
             continue
-        rs, cs = _crop(*cstats[c, :4], max(2 * ring, cfg.layout_colour_rim_px) + 2, h, w)
+        rs, cs = _crop(*cstats[c, :4], 2 * ring + 2, h, w)
         hole = comp[rs, cs] == c
         yy, xx = np.nonzero(hole)
         px = (yy + rs.start) * w + (xx + cs.start)
@@ -246,8 +240,8 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
             box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
             if not _hides_little(nc, dc, box, current, rays, cfg):
                 continue
-            if split and _colour_step_on_plane(part, rs, cs, nc, dc, current, fill_normal, rays, rgb, w, cfg) \
-                    > cfg.layout_max_colour_diff:         # the colour test of floors and ceilings
+            if split and _colour_step_on_plane(part, rs, cs, nc, dc, current, fill_normal, rays, rgb, w, cfg,
+                                               later) > cfg.layout_max_colour_diff:   # floors and ceilings
                 continue
             accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
             if accepted and keep.any():

@@ -130,15 +130,12 @@ class PlanarFillConfig:
     #: a hole takes a bounding plane only with this many depths on its rim lying on the plane
     layout_min_rim_support_px: int = 8
     #: a floor or ceiling hole takes its bounding plane only when, along its rim on that plane, its colour
-    #: goes on without a step: the mean colour of the hole's pixels within support_ring_px of its border,
-    #: next to the plane's depths within layout_colour_rim_px around the hole, against the mean of those
-    #: plane pixels (largest channel difference, 0-255; 0 = no test). A uniform wall standing in front,
-    #: whose rays run on to the floor behind it, shows a step where it stands on the floor; the slow
-    #: shading across a real floor or ceiling does not count, being compared locally. Walls are exempt
+    #: goes on without a step: the mean colour of the hole's pixels within support_ring_px of the rim
+    #: pixels that lie on the plane, against the mean of those rim pixels (largest channel difference,
+    #: 0-255; 0 = no test). A uniform wall standing in front, whose rays run on to the floor behind it,
+    #: shows a step where it stands on the floor; the slow shading across a real floor or ceiling does not
+    #: count, being compared locally. Walls are exempt
     layout_max_colour_diff: float = 30.0
-    #: ... the plane's colour is taken this far around the hole, pixels: right at the edge the pixels mix
-    #: both surfaces, and a wall's contact shadow darkens the floor along its foot to the wall's shade
-    layout_colour_rim_px: int = 8
     #: second check, against the neighbours' filled maps: a fill is dropped when more than this fraction
     #: of the neighbour depths it meets lie behind it
     max_cross_fraction: float = 0.2
