@@ -11,8 +11,8 @@ between the pixels just above and just below it, so that what spans less than ha
 or a picture's top, does not count); the curves of all the walls and keyframes are averaged. The
 ceiling is the highest height with a clear step (a local maximum of the curve, of a minimum contrast
 and well above the curve's typical level): the tops of windows that span much of a wall are clear
-steps too, but lower. The search starts well above the cameras, held at eye height, so that the top of
-furniture seen against a wall (a bookshelf, 1.8-2 m) does not pass for the ceiling.
+steps too, but lower. The search starts well above the cameras, held at eye height, so that the tops
+of doors and of furniture seen against a wall (a bookshelf, 1.8-2.1 m) do not pass for the ceiling.
 
 Units: metres, world z up; poses camera-to-world with OpenCV camera axes; pixel centres at +0.5.
 """
@@ -34,8 +34,9 @@ class CeilingEdgeConfig:
     #: search at all (only used when the layout found no ceiling)
     enabled: bool = True
     #: candidate heights from the highest camera + min_above_camera_m to + max_above_camera_m, step_m apart
-    #: (cameras at eye height, 1.4-1.7 m, under ceilings of 2.3 m and more)
-    min_above_camera_m: float = 0.6
+    #: (cameras at eye height, 1.4-1.7 m, under ceilings of 2.3 m and more; the tops of doors, 2.0-2.1 m,
+    #: and of tall furniture stay below the range)
+    min_above_camera_m: float = 0.7
     max_above_camera_m: float = 2.5
     step_m: float = 0.01
     #: points along each wall's line every line_step_m; a wall counts in a keyframe with at least
