@@ -134,30 +134,6 @@ def _colour_step(part: np.ndarray, on_rim: np.ndarray, rgb_crop: np.ndarray, rin
     return float(np.abs(rgb_crop[band].mean(0) - rgb_crop[on_rim].mean(0)).max())
 
 
-def _colour_step_on_plane(part: np.ndarray, rs: slice, cs: slice, nc: np.ndarray, dc: float, current: np.ndarray,
-                          fill_normal: np.ndarray, rays: np.ndarray, rgb: np.ndarray, w: int,
-                          cfg: PlanarFillConfig, same_plane_only: bool) -> float:
-    """_colour_step of a hole's part (crop (rs, cs) of the image, (h', w') uint8) against its rim pixels
-    (cfg.support_ring_px around it) whose depth (current, (h*w,)) lies on the plane (camera frame
-    nc . X + dc = 0). With ``same_plane_only`` a fill's pixels count only when the fill lies on this plane
-    (fill_normal: per pixel the normal of the fill its depth comes from, 0 for stereo): the rim of a
-    ceiling strip found from the walls' top edges is those walls' fills, which meet the ceiling there
-    and so lie within the depth tolerance of it."""
-    ring = cfg.support_ring_px
-    around = cv2.dilate(part, np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)).astype(bool) & ~part.astype(bool)
-    ay, ax = np.nonzero(around)
-    a_px = (ay + rs.start) * w + (ax + cs.start)
-    d_cur = current[a_px]
-    da, _ = plane_depth(nc, dc, rays[:, a_px])
-    on = (d_cur > 0) & (da > 0) & (np.abs(d_cur - da) <= cfg.rim_behind_rel_tol * np.maximum(da, 1e-9))
-    if same_plane_only:
-        n_fill = fill_normal[a_px]
-        on &= ~n_fill.any(1) | (np.abs(n_fill @ nc) >= _SAME_PLANE_COS)
-    on_rim = np.zeros(part.shape, bool)
-    on_rim[ay[on], ax[on]] = True
-    return _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring)
-
-
 def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: np.ndarray, rays: np.ndarray,
                  views: list[NeighbourView], pose: np.ndarray, planes_w: list[tuple[np.ndarray, float]],
                  cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float,
@@ -231,7 +207,7 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
             ry, rx = np.nonzero(rim)
             rim_px = (ry + rs.start) * w + (rx + cs.start)
             measured = current[rim_px] > 0
-            rim_px = rim_px[measured]
+            ry, rx, rim_px = ry[measured], rx[measured], rim_px[measured]
             dr, _ = plane_depth(nc, dc, rays[:, rim_px])
             on = (dr > 0) & (np.abs(current[rim_px] - dr) <= cfg.rim_behind_rel_tol * np.maximum(dr, 1e-9))
             if on.sum() < cfg.layout_min_rim_support_px:
@@ -240,9 +216,18 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
             box = (box // (cs.stop - cs.start) + rs.start) * w + (box % (cs.stop - cs.start) + cs.start)
             if not _hides_little(nc, dc, box, current, rays, cfg):
                 continue
-            if split and _colour_step_on_plane(part, rs, cs, nc, dc, current, fill_normal, rays, rgb, w, cfg,
-                                               later) > cfg.layout_max_colour_diff:   # floors and ceilings
-                continue
+            if split:                                    # the colour test of floors and ceilings
+                colour_ref = on.copy()
+                if later:
+                    # a ceiling strip's rim is the walls' new fills, which meet the ceiling there and so lie
+                    # within the depth tolerance of it: only stereo and fills on this plane give its colour
+                    n_fill = fill_normal[rim_px]
+                    colour_ref &= ~n_fill.any(1) | (np.abs(n_fill @ nc) >= _SAME_PLANE_COS)
+                on_rim = np.zeros(part.shape, bool)
+                on_rim[ry[colour_ref], rx[colour_ref]] = True
+                if _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring) \
+                        > cfg.layout_max_colour_diff:
+                    continue
             accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
             if accepted and keep.any():
                 new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
