@@ -89,6 +89,14 @@ class EdgeRefineConfig:
     search_m: float = 0.32
     step_m: float = 0.01
     line_step_m: float = 0.03
+    #: when the strongest step lies at the end of +-search_m, the ceiling edge alone is searched again over
+    #: the offsets that move the edges by up to search_px pixels in the keyframes (far walls), at most
+    #: +-max_search_m
+    search_px: float = 20.0
+    max_search_m: float = 0.8
+    #: the wall moves to the centre of the samples around the peak with at least this share of its
+    #: contrast (0: to the parabola vertex through the peak and its neighbours)
+    plateau_share: float = 0.8
     #: the colour step is measured between the pixels this far to either side of the projected edge
     edge_offset_px: float = 3.0
     #: and the wall next to the edge compared with the wall this far from it

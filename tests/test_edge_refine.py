@@ -83,3 +83,48 @@ def test_without_a_floor_or_when_skipped_the_wall_stays():
     planes = [off, fragment_plane_on(floor, 0.0, rng)]
     (skipped, _), _ = refine_wall_offsets(planes, views, EdgeRefineConfig(), skip=[True, False])
     assert skipped is off
+
+
+def _far_views(quads, distance_m: float, n_views: int = 7):
+    """640 x 480 keyframes walking 0.6 m sideways at distance_m from the back wall (y = 5), looking
+    level at it: its floor and ceiling edges are both in view."""
+    w, h = 640, 480
+    K = intrinsics(w, h)
+    poses = [look_at(np.array([1.7 + x, 5.0 - distance_m, 1.3]), np.array([1.7 + x, 5.0, 1.2]))
+             for x in np.linspace(0.0, 0.6, n_views)]
+    colors = [render(quads, K, p, w, h)[0] for p in poses]
+    return prepare_colour_views(colors, [K] * n_views, poses, max_width_px=640)
+
+
+def _far_scene(seed: int = 3):
+    quads = room_scene(seed=seed, size=(4.0, 5.0, 2.5), table=False, textureless_walls=True)
+    return quads, _face(quads, 1, -1.0, 5.0), _face(quads, 2, 1.0, 0.0), _face(quads, 2, -1.0, 2.5)
+
+
+def test_a_far_wall_beyond_the_search_range_moves_to_its_ceiling_edge():
+    """4.6 m away, a wall 42 cm in front of itself (more than search_m) moves by its ceiling edge:
+    there its edges move by a few pixels per decimetre."""
+    quads, wall, floor, ceiling = _far_scene()
+    rng = np.random.default_rng(0)
+    config = EdgeRefineConfig()
+    planes = [fragment_plane_on(wall, 0.42, rng), fragment_plane_on(floor, 0.0, rng),
+              fragment_plane_on(ceiling, 0.0, rng)]
+    (moved, _, _), (report, _, _) = refine_wall_offsets(planes, _far_views(quads, 4.6), config)
+    assert 0.42 > config.search_m
+    assert report.px_per_m * config.search_m < config.search_px, report      # far enough for the wider search
+    assert abs(moved.offset - wall.offset) < 0.04, (moved.offset, wall.offset, report)   # 1 px = 3 cm
+    # without a ceiling the floor edge alone does not reach that far: the wall stays
+    views = _far_views(quads, 4.6)
+    (alone, _), _ = refine_wall_offsets(planes[:2], views, config)
+    assert alone is planes[0]
+
+
+def test_a_near_wall_is_never_searched_beyond_the_range():
+    """1.6 m away the edges move by many pixels per decimetre: a wall 42 cm off is left alone (its
+    stereo would not be that far off; a step that far is something else)."""
+    quads, wall, floor, ceiling = _far_scene()
+    rng = np.random.default_rng(1)
+    planes = [fragment_plane_on(wall, 0.42, rng), fragment_plane_on(floor, 0.0, rng),
+              fragment_plane_on(ceiling, 0.0, rng)]
+    (moved, _, _), (report, _, _) = refine_wall_offsets(planes, _far_views(quads, 1.6), EdgeRefineConfig())
+    assert moved is planes[0], report

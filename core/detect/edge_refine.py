@@ -10,7 +10,10 @@ where those edges, projected into the fragment's keyframes, show the strongest c
 1. the floor (the largest level up-facing plane at the lowest height of the fragment) and the
    ceiling (likewise, down-facing, at the highest); their heights are the medians of their points;
 2. for every candidate offset (+-search_m in steps of step_m), the line where the shifted wall meets
-   that height, sampled along the wall's support (every line_step_m);
+   that height, sampled along the wall's support (every line_step_m); a far wall whose strongest
+   step lies at the end of that range is searched again, by its ceiling edge alone, over the offsets
+   that move that edge by up to ``search_px`` pixels in the keyframes (at most ``max_search_m``):
+   its stereo offset can be farther off;
 3. per keyframe that sees the line from the room side, the median colour difference between the
    pixels ``edge_offset_px`` to either side of the projected line (the wall side and the floor or
    ceiling side); the contrast is the sum over RGB of its absolute value, averaged over the views
@@ -154,9 +157,56 @@ def _parabola_peak(x: np.ndarray, y: np.ndarray, k: int) -> float:
     return float(x[k] + 0.5 * (a - c) / den * (x[1] - x[0]))
 
 
-def refine_wall(plane: FragmentPlane, floor: FragmentPlane | None, ceiling: FragmentPlane | None,
+def _wall_curves(views: list[GrayViews], normal: np.ndarray, offset: float, points: np.ndarray,
+                 levels: list[tuple[float | None, float]], shifts_m: np.ndarray,
+                 config: EdgeRefineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """Contrast, same-colour share and pixels per metre (J,) of a wall's edges with the given
+    (level height in metres, up) pairs for each shift (means over the edges that some view sees), and
+    how many edges entered."""
+    curves = []
+    for height_m, up in levels:
+        if height_m is None:
+            continue
+        r = _edge_curve(views, normal, offset, points, float(height_m), up, shifts_m, config)
+        if r is not None:
+            curves.append(r)
+    if not curves:
+        return None
+    return (np.mean([c for c, _, _ in curves], 0), np.mean([s for _, s, _ in curves], 0),
+            np.mean([m for _, _, m in curves], 0), len(curves))
+
+
+def _plateau_centre(x: np.ndarray, y: np.ndarray, k: int, share: float) -> float:
+    """Centre of the run of samples around the maximum k with y >= share * y[k]; the parabola vertex
+    when share is 0 or the run reaches an end of x.
+
+    The step between two pixels edge_offset_px to either side of a line is about as strong wherever the
+    true edge lies between them: the curve has a flat top some pixels wide, whose highest sample is
+    set by noise and shading; its centre is where the edge is."""
+    if share <= 0.0:
+        return _parabola_peak(x, y, k)
+    above = y >= share * y[k]
+    a = k
+    while a > 0 and above[a - 1]:
+        a -= 1
+    b = k
+    while b < len(y) - 1 and above[b + 1]:
+        b += 1
+    if a == 0 or b == len(y) - 1:
+        return _parabola_peak(x, y, k)
+    return 0.5 * float(x[a] + x[b])
+
+
+def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: float | None,
                 views: list[GrayViews], config: EdgeRefineConfig) -> tuple[FragmentPlane, EdgeRefinement]:
-    """One wall moved along its normal to its strongest floor and ceiling edges (or kept)."""
+    """One wall moved along its normal to its strongest edges with the floor and the ceiling at the
+    given heights (world z, metres; None: no such edge), or kept.
+
+    The search spans +-search_m. When its strongest step lies at the end of that range and the edges
+    move by less than search_px pixels in the keyframes over it (a far wall, whose stereo offset can be
+    farther off), the ceiling edge alone is searched again over +-search_px pixels' worth of offset (at
+    most max_search_m): along the floor, the foot of a cabinet or a rug in front of the wall makes
+    steps of its own, while nothing usually stands in front of a wall's top edge."""
     n = np.asarray(plane.normal, np.float64)
     d = float(plane.offset)
     pts = np.asarray(plane.points, np.float64)
@@ -164,26 +214,28 @@ def refine_wall(plane: FragmentPlane, floor: FragmentPlane | None, ceiling: Frag
     if abs(n[2]) > config.max_wall_abs_nz or len(pts) < config.min_points or len(views[0].images) < 1:
         return plane, kept
     shifts = np.arange(-config.search_m, config.search_m + 1e-9, config.step_m)
-    curves = []
-    for level, up in ((floor, 1.0), (ceiling, -1.0)):
-        if level is None:
-            continue
-        r = _edge_curve(views, n, d, pts, float(np.median(level.points[:, 2])), up, shifts, config)
-        if r is not None:
-            curves.append(r)
-    if not curves:
+    found = _wall_curves(views, n, d, pts, [(floor_z_m, 1.0), (ceiling_z_m, -1.0)], shifts, config)
+    if found is None:
         return plane, kept
-    contrast = np.mean([c for c, _, _ in curves], 0)
-    same_share = np.mean([s for _, s, _ in curves], 0)
-    px_per_m = np.mean([m for _, _, m in curves], 0)
+    contrast, same_share, px_per_m, lines = found
     k = int(np.argmax(contrast))
     k0 = int(np.argmin(np.abs(shifts)))
-    report = EdgeRefinement(0.0, len(curves), float(contrast[k0]), float(contrast[k]), float(px_per_m[k]))
+    if (k < 2 or k > len(shifts) - 3) and ceiling_z_m is not None and px_per_m[k0] > 0:
+        wider = min(config.max_search_m, config.search_px / float(px_per_m[k0]))
+        if wider > config.search_m + config.step_m:
+            wide_shifts = np.arange(-wider, wider + 1e-9, config.step_m)
+            wide_shifts -= wide_shifts[int(np.argmin(np.abs(wide_shifts)))]   # keep an exact zero shift
+            top = _wall_curves(views, n, d, pts, [(ceiling_z_m, -1.0)], wide_shifts, config)
+            if top is not None:
+                shifts, (contrast, same_share, px_per_m, lines) = wide_shifts, top
+                k = int(np.argmax(contrast))
+                k0 = int(np.argmin(np.abs(shifts)))
+    report = EdgeRefinement(0.0, lines, float(contrast[k0]), float(contrast[k]), float(px_per_m[k]))
     inside = 2 <= k <= len(shifts) - 3
     if not (inside and contrast[k] >= config.min_contrast and contrast[k] >= config.min_ratio * contrast[k0]
             and same_share[k] >= config.min_same_share):
         return plane, report
-    shift = _parabola_peak(shifts, contrast, k)
+    shift = _plateau_centre(shifts, contrast, k, config.plateau_share)
     report.shift_m = shift
     moved = replace(plane, offset=d + shift, points=(pts - shift * n).astype(np.float32))
     return moved, report
@@ -194,13 +246,15 @@ def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], con
     """Every wall of a fragment (not in ``skip``) refined by its floor and ceiling edges."""
     floor = _level_plane(planes, True, config.level_min_cos, config.level_band_m)
     ceiling = _level_plane(planes, False, config.level_min_cos, config.level_band_m)
+    floor_z = None if floor is None else float(np.median(floor.points[:, 2]))
+    ceiling_z = None if ceiling is None else float(np.median(ceiling.points[:, 2]))
     out, report = [], []
     for i, plane in enumerate(planes):
         if skip is not None and skip[i]:
             out.append(plane)
             report.append(EdgeRefinement(0.0))
             continue
-        p, r = refine_wall(plane, floor, ceiling, views, config)
+        p, r = refine_wall(plane, floor_z, ceiling_z, views, config)
         out.append(p)
         report.append(r)
     return out, report
