@@ -90,8 +90,8 @@ class EdgeRefineConfig:
     step_m: float = 0.01
     line_step_m: float = 0.03
     #: when the strongest step lies at the end of +-search_m, the ceiling edge alone is searched again over
-    #: the offsets that move the edges by up to search_px pixels in the keyframes (far walls), at most
-    #: +-max_search_m
+    #: the offsets that move the edges by up to search_px pixels in the keyframes (as compared, at most
+    #: PhotoRefineConfig.max_width_px wide; far walls), at most +-max_search_m
     search_px: float = 20.0
     max_search_m: float = 0.8
     #: the wall moves to the centre of the samples around the peak with at least this share of its
