@@ -286,6 +286,9 @@ class ReconConfig:
     room_wall_direction: bool = True
     #: ... from at most this many frames
     room_direction_frames: int = 48
+    #: mvs: CPU threads its plane sweeps run in, one reference keyframe each (the depth maps are the same
+    #: for any number); None = one per core, at most 4
+    sweep_threads: int | None = None
     #: neural: full | no_plane_branch | no_voting_branch (the paper's clustering ablations, core/neural/backend.py)
     neural_variant: str = "full"
     detect: DetectConfig = field(default_factory=DetectConfig)

@@ -151,10 +151,11 @@ def _depth_views(frames: list[Frame]) -> list[DepthView]:
 
 def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
                room_wall_yaw_deg: float | None = None, room_planes: tuple = (),
-               previous: list = ()) -> tuple[list[DepthView], list]:
+               previous: list = (), sweep_threads: int | None = None) -> tuple[list[DepthView], list]:
     """Plane-sweep depth (core.geometry.mvs) of the keyframes, as depth views at most 640 px wide (their
     intrinsics scaled from the colour's), and the last keyframes with their depth as StereoViews for the
-    next fragment's stereo (``previous`` are the ones this fragment was lent)."""
+    next fragment's stereo (``previous`` are the ones this fragment was lent; ``sweep_threads``: see
+    ReconConfig)."""
     try:
         from .geometry.mvs import MvsConfig, StereoView, estimate_depth_maps
     except ImportError as exc:
@@ -163,7 +164,8 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
 
     # the stereo works at 160 px; its depth maps come back at most 640 px wide for the TSDF (a 4K or
     # 12 MP photo costs what a 640 px one does, and the 4 cm voxels need no more)
-    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes, output_width_px=640)
+    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes, output_width_px=640,
+                       sweep_workers=max(0, int(sweep_threads or 0)))
     depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
                                  device=device, max_depth_m=max_depth_m, config=config, previous=previous)
     views = []
@@ -452,7 +454,8 @@ class Reconstructor:
             views = _depth_views(frames)
         else:
             views, self._lent_views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg,
-                                                 self._room_planes(), self._lent_views)
+                                                 self._room_planes(), self._lent_views,
+                                                 sweep_threads=cfg.sweep_threads)
         if neural_planes is not None:
             pass
         elif views:

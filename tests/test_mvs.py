@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -154,6 +156,28 @@ def test_torch_only_path_matches(textured_room, monkeypatch):
     diff = np.concatenate([np.abs(a[m] - b[m]) / b[m] for a, b, m in zip(res.depth_maps,
                                                                         textured_room["result"].depth_maps, same)])
     assert np.median(diff) < 1e-3  # only the image borders of the box filter differ
+
+
+def test_sweeps_in_threads_give_the_same_depth_as_one_after_the_other(textured_room, monkeypatch):
+    """MvsConfig.sweep_workers runs the references' sweeps in threads; each sweep is independent of the
+    others, so the depth maps must be identical to the last bit."""
+    threads = []
+    sweep_family = mvs._sweep_family
+
+    def recording(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return sweep_family(*args, **kwargs)
+
+    monkeypatch.setattr(mvs, "_sweep_family", recording)
+    args = (textured_room["colors"], [textured_room["K"]] * N_KEYFRAMES, textured_room["poses"])
+    one = run_mvs(*args, config=MvsConfig(sweep_workers=1))
+    assert set(threads) == {threading.current_thread().name}
+    threads.clear()
+    three = run_mvs(*args, config=MvsConfig(sweep_workers=3))
+    assert len({t for t in threads if t.startswith("planarrecon-sweep")}) >= 2
+    assert sum(int((d > 0).sum()) for d in one.depth_maps) > 0.3 * one.depth_maps[0].size * N_KEYFRAMES
+    for a, b in zip(one.depth_maps, three.depth_maps):
+        assert np.array_equal(a, b)
 
 
 def test_degenerate_inputs_return_zero_maps():
@@ -439,6 +463,49 @@ def test_wall_yaw_from_lines_follows_a_turned_world():
     yaw25, _ = wall_yaw_from_lines(colors, [K] * 3, turned)
     assert yaw0 is not None and abs((yaw0 + 45.0) % 90.0 - 45.0) < 1.0
     assert yaw25 is not None and abs((yaw25 - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
+
+
+def test_lines_between_colours_of_equal_brightness_are_found():
+    """A room whose walls and floor differ in colour but not in brightness: the edges between them are
+    lost in a grey image; line segments are found in each colour channel, so they still give the
+    direction."""
+    import cv2
+
+    from planarrecon_blender.core.geometry.mvs_lines import horizontal_line_yaws, wall_yaw_from_lines
+
+    poses = line_poses(3)
+    quads = room_scene(seed=0, table=False)
+    for i, q in enumerate(quads[:6]):  # grey 101.9 and 101.8: (0.299, 0.587, 0.114) . rgb
+        q.texture[:] = (200, 60, 60) if i % 2 else (56, 134, 56)
+    colors, _, _, K = render_keyframes(quads, poses)
+    grey = cv2.cvtColor(colors[0], cv2.COLOR_RGB2GRAY)
+    assert np.ptp(grey) <= 2  # no edge left in grey
+    _, w_grey = horizontal_line_yaws(np.repeat(grey[..., None], 3, 2), K, poses[0])
+    _, w_colour = horizontal_line_yaws(colors[0], K, poses[0])
+    assert w_grey.sum() < 20 and w_colour.sum() > 300
+    turned = [yaw_transform(25.0) @ P for P in poses]
+    yaw25, _ = wall_yaw_from_lines(colors, [K] * 3, turned)
+    assert yaw25 is not None and abs((yaw25 - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
+
+
+def test_room_direction_is_kept_where_the_fragment_lines_support_it(monkeypatch):
+    """A fragment whose strongest lines are a turned crate (60 % of the length at 40 degrees) keeps the
+    room's direction (10 degrees, 40 %); it takes its own only where its lines do not show the room's."""
+    from planarrecon_blender.core.geometry import mvs_lines
+
+    yaws = np.r_[np.full(60, 40.0), np.full(40, 10.5)]
+    monkeypatch.setattr(mvs_lines, "horizontal_line_yaws", lambda color, K, pose: (yaws, np.full(100, 10.0)))
+    frames = ([np.zeros((4, 4, 3), np.uint8)] * 2, [np.eye(3)] * 2, [np.eye(4)] * 2)
+    own, _ = mvs_lines.wall_yaw_from_lines(*frames)
+    assert own == pytest.approx(40.0, abs=0.6)
+    lines = ([yaws] * 2, [np.full(100, 10.0)] * 2)
+    assert 0.5 < mvs_lines.yaw_support(*lines, 10.2) < 0.8 and mvs_lines.yaw_support(*lines, 70.0) < 0.01
+    kept, _ = mvs_lines.wall_yaw_from_lines(*frames, room_yaw_deg=10.2)
+    assert kept == pytest.approx(10.2)
+    other, _ = mvs_lines.wall_yaw_from_lines(*frames, room_yaw_deg=70.0)
+    assert other == pytest.approx(40.0, abs=0.6)
+    strict, _ = mvs_lines.wall_yaw_from_lines(*frames, room_yaw_deg=10.2, min_room_support=0.9)
+    assert strict == pytest.approx(40.0, abs=0.6)
 
 
 def _uniform_room_keyframes(poses):

@@ -5,6 +5,7 @@ not depend on the real detector's tuning); the end-to-end tests use the real cor
 core.track modules and are skipped while those are not available.
 """
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -196,9 +197,9 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
     monkeypatch.setattr(pipeline, "room_wall_yaw_deg", lambda seq, n, k: calls.append((n, k)) or 12.5)
     real = pipeline._mvs_views
     rooms, lent = [], []
-    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None, room=(), previous=():
+    monkeypatch.setattr(pipeline, "_mvs_views", lambda frames, dev, depth, yaw=None, room=(), previous=(), **kw:
                         seen.append(yaw) or rooms.append(room) or lent.append(list(previous)) or
-                        real(frames, dev, depth, yaw, room, previous))
+                        real(frames, dev, depth, yaw, room, previous, **kw))
     poses = orbit_poses(60, radius=0.3)[:6]
     seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
     rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all"))
@@ -233,6 +234,28 @@ def test_mvs_depth_of_wide_photos_is_fused_at_640_px():
     small = MemorySequence(room_scene(seed=0, size=ROOM), poses, 320, 240, with_depth=False)
     assert [v.depth_m.shape for v in pipeline._mvs_views([small.frame(i) for i in range(3)], "cpu", 5.0)[0]] \
         == [(240, 320)] * 3  # narrower input: its own size
+
+
+def test_threads_option_reaches_the_mvs_sweeps(monkeypatch):
+    """`reconstruct --threads N` (ReconConfig.sweep_threads) sets how many stereo sweeps run at once."""
+    from planarrecon_blender.core import pipeline
+    from planarrecon_blender.core.commands import reconstruct
+    from planarrecon_blender.core.geometry import mvs
+
+    workers = []
+    real = mvs.estimate_depth_maps
+    monkeypatch.setattr(mvs, "estimate_depth_maps", lambda *a, config=None, **kw:
+                        workers.append(config.sweep_workers) or real(*a, config=config, **kw))
+    poses = orbit_poses(60, radius=0.3)[:3]
+    frames = [MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False).frame(i)
+              for i in range(3)]
+    pipeline._mvs_views(frames, "cpu", 5.0)
+    pipeline._mvs_views(frames, "cpu", 5.0, sweep_threads=1)
+    assert workers == [0, 1]  # 0: one per core
+    parser = argparse.ArgumentParser()
+    reconstruct.add_arguments(parser)
+    assert reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o"])).sweep_threads is None
+    assert reconstruct.config_from_args(parser.parse_args(["seq", "--out", "o", "--threads", "2"])).sweep_threads == 2
 
 
 class HoleySequence(MemorySequence):

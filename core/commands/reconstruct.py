@@ -45,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-scale-estimate", action="store_true",
                         help="take the units of a capture without metric scale as metres")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help="CPU threads for torch (default: torch's choice; 1 is much faster on a busy machine)")
+                        help="CPU threads for torch, and for the mvs plane sweeps (default: torch's choice, and one "
+                             "sweep per core up to 4; 1 keeps a run on one core, e.g. for several runs side by side)")
     parser.add_argument("--save-surface", action="store_true",
                         help="also write surface.npz: every fragment's surface points, normals, weights, fragment")
     parser.add_argument("--no-texture", action="store_true",
@@ -96,6 +97,10 @@ def config_from_args(args: argparse.Namespace):
         cfg.mesh.lowpoly_tolerance_m = float(args.lowpoly_tolerance)
     if getattr(args, "no_fill_hidden", False):
         cfg.mesh.fill_hidden_m = 0.0
+    if getattr(args, "threads", None) is not None:
+        if args.threads < 1:
+            raise SystemExit("planarrecon reconstruct: --threads must be >= 1")
+        cfg.sweep_threads = int(args.threads)
     return cfg
 
 
@@ -216,8 +221,6 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     if args.threads is not None:
-        if args.threads < 1:
-            raise SystemExit("planarrecon reconstruct: --threads must be >= 1")
         import torch
 
         torch.set_num_threads(int(args.threads))

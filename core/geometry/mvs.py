@@ -27,7 +27,9 @@ axes in the z-up world. Pixel (row i, column j) has its centre at image coordina
 from __future__ import annotations
 
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -81,8 +83,11 @@ class MvsConfig:
     #: to the normals of the fronto-parallel stereo depth when the lines show no clear direction
     wall_yaw_from_lines: bool = True
     #: the room's wall direction from frames across the whole sequence (degrees; None = unknown), set by the
-    #: pipeline: used where the fragment's own lines show no clear direction (instead of the stereo fallback)
+    #: pipeline: kept where the fragment's own lines support it, and used where they show no clear
+    #: direction (instead of the stereo fallback)
     room_wall_yaw_deg: float | None = None
+    #: ... "support": the fragment's line-yaw histogram at the room's direction, as a fraction of its peak
+    room_yaw_min_support: float = 0.2
     #: the room's bounding planes found so far (world (normal, offset) pairs, n . X + d = 0), set by the
     #: pipeline from the map: candidates of the fragment's layout (core/geometry/mvs_layout.py) besides its
     #: own fills, so a wall the fragment sees too little of to fill is still where the map has it
@@ -109,6 +114,10 @@ class MvsConfig:
     #: the robust choice on a small shared CPU: with two threads each short elementwise op waits for both
     #: cores, and any other busy process makes that several times slower than one thread
     torch_threads: int | None = 1
+    #: reference keyframes swept at once, each in its own thread with its own torch ops (the sweeps of
+    #: different references share nothing, so the depth maps are the same for any number); 0 = one per
+    #: CPU core, at most 4. Only on the CPU: on CUDA the sweeps run one after the other
+    sweep_workers: int = 0
     #: keep a pixel only if its aggregated cost 1 - ZNCC is at most this
     max_cost: float = 0.35
     #: ... and at most this fraction of the best cost outside +-2 hypotheses of its minimum (uniqueness)
@@ -554,6 +563,23 @@ def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarr
             torch.set_num_threads(threads_before)
 
 
+def _sweep_workers(cfg: MvsConfig, device: torch.device, n_refs: int) -> int:
+    """Threads for the per-reference sweeps: cfg.sweep_workers (0 = CPU cores, at most 4), 1 on CUDA."""
+    if device.type != "cpu":
+        return 1
+    wanted = int(cfg.sweep_workers) if cfg.sweep_workers > 0 else min(4, os.cpu_count() or 1)
+    return max(1, min(wanted, n_refs))
+
+
+def _map_refs(fn, refs: list[int], workers: int) -> dict:
+    """{r: fn(r)} over the reference keyframes, in `workers` threads (torch and OpenCV release the GIL in
+    their kernels; each call stays on one core as the caller set torch's intra-op threads)."""
+    if workers <= 1:
+        return {r: fn(r) for r in refs}
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planarrecon-sweep") as pool:
+        return dict(zip(refs, pool.map(fn, refs)))
+
+
 def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
              previous: list[StereoView] = ()) -> MvsResult:
     t_start = time.perf_counter()
@@ -612,12 +638,14 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
 
     # pass 1: fronto-parallel planes
     t0 = time.perf_counter()
-    best: dict[int, _Best] = {}
     ones = torch.ones(h * w, device=dev, dtype=dt)
-    for r in refs:
-        ref = {"gray": gray[r]}
+    workers = _sweep_workers(cfg, dev, len(refs))
+
+    def sweep_fronto(r: int) -> _Best:
         fam = _family(ones, cfg.fronto_planes, min_d, max_d, fronto=True)
-        best[r] = _sweep_family(fam, ref, srcs[r], cfg, min_d, max_d)
+        return _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d)
+
+    best: dict[int, _Best] = _map_refs(sweep_fronto, refs, workers)
     timings["sweep_fronto"] = time.perf_counter() - t0
 
     # dominant wall direction
@@ -626,7 +654,8 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     yaw_from_lines = False
     if yaw_deg is None and cfg.wall_yaw_from_lines:
         yaw_deg, _ = wall_yaw_from_lines([colors[r] for r in refs], [Ks_in[r] for r in refs],
-                                         [poses_in[r] for r in refs])
+                                         [poses_in[r] for r in refs], room_yaw_deg=cfg.room_wall_yaw_deg,
+                                         min_room_support=cfg.room_yaw_min_support)
         yaw_estimated = yaw_from_lines = yaw_deg is not None
         if yaw_deg is None and cfg.room_wall_yaw_deg is not None:
             yaw_deg = float(cfg.room_wall_yaw_deg) % 90.0
@@ -650,16 +679,17 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if yaw_deg is not None and cfg.sweep_vertical:
         a = math.radians(yaw_deg)
         normals_w += [(math.cos(a), math.sin(a), 0.0), (-math.sin(a), math.cos(a), 0.0)]
-    for r in refs:
-        ref = {"gray": gray[r]}
+
+    def sweep_families(r: int) -> _Best:
         fams = None
         for nw in normals_w:
             n_cam = Tt[r][:3, :3].T @ torch.tensor(nw, dtype=dt, device=dev)
             scale_p = (n_cam @ rays[r]).abs()
             fam = _family(scale_p, cfg.family_planes, min_d, max_d)
-            fams = _merge(fams, _sweep_family(fam, ref, srcs[r], cfg, min_d, max_d))
-        if fams is not None:
-            best[r] = _merge(best[r], fams, cfg.family_cost_margin)
+            fams = _merge(fams, _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d))
+        return best[r] if fams is None else _merge(best[r], fams, cfg.family_cost_margin)
+
+    best = _map_refs(sweep_families, refs, workers)
     timings["sweep_families"] = time.perf_counter() - t0
 
     # refinement on finer images

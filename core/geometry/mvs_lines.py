@@ -6,7 +6,9 @@ segment that is not vertical in 3D back-projects, if horizontal, to a unique wor
 intersection of its interpretation plane (through the camera centre and the segment) with the
 horizontal plane. The yaws of those directions, folded modulo 90 degrees and weighted by segment length,
 peak at the wall direction. Line segments exist even on textureless walls (their edges and corners), so
-this works where stereo depth is sparse, and it needs no depth at all.
+this works where stereo depth is sparse, and it needs no depth at all. Segments are found in each colour
+channel: the edge between two surfaces of equal brightness but different colour (a painted wall against
+a tiled floor) is invisible in a grey image.
 
 Units: degrees for yaw (of a wall normal about world z, in [0, 90)); pixels for segments. Poses are 4x4
 camera-to-world with OpenCV camera axes in the z-up world.
@@ -26,18 +28,23 @@ def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, 
     and the segments' lengths (pixels at the input size) as weights.
 
     color: HxWx3 uint8 RGB; K: its 3x3 intrinsics; pose: 4x4 camera-to-world. Segments come from OpenCV's
-    LSD on a width_px-wide grey copy (segments shorter than min_length_px there are dropped); segments
-    pointing at the vertical vanishing point (within vertical_tol_deg) are left out (vertical in 3D, they
-    say nothing about the yaw)."""
-    gray = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2GRAY)
-    scale = min(1.0, width_px / gray.shape[1])
+    LSD on each channel of a width_px-wide copy (an edge seen in several channels counts once per channel;
+    segments shorter than min_length_px there are dropped); segments pointing at the vertical vanishing
+    point (within vertical_tol_deg) are left out (vertical in 3D, they say nothing about the yaw)."""
+    small = np.ascontiguousarray(color)
+    if small.ndim == 2:
+        small = small[..., None]
+    scale = min(1.0, width_px / small.shape[1])
     if scale < 1.0:
-        gray = cv2.resize(gray, (width_px, max(8, int(round(gray.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
-    lines = cv2.createLineSegmentDetector().detect(gray)[0]
-    if lines is None or not len(lines):
+        small = cv2.resize(small, (width_px, max(8, int(round(small.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
+        small = small.reshape(small.shape[:2] + (-1,))
+    lsd = cv2.createLineSegmentDetector()
+    found = [lsd.detect(np.ascontiguousarray(small[..., c]))[0] for c in range(small.shape[2])]
+    found = [f.reshape(-1, 4) for f in found if f is not None and len(f)]
+    if not found:
         return np.zeros(0), np.zeros(0)
     # LSD puts pixel centres at integer coordinates, this project at +0.5; then back to the input size
-    seg = (lines.reshape(-1, 4).astype(np.float64) + 0.5) / scale
+    seg = (np.concatenate(found).astype(np.float64) + 0.5) / scale
     a, b = seg[:, :2], seg[:, 2:]
     length = np.linalg.norm(b - a, axis=1)
     keep = length * scale >= min_length_px
@@ -66,9 +73,17 @@ def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, 
 
 
 def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
-                        min_peak_ratio: float = 8.0, min_weight_px: float = 400.0) -> tuple[float | None, float]:
+                        min_peak_ratio: float = 8.0, min_weight_px: float = 400.0,
+                        room_yaw_deg: float | None = None,
+                        min_room_support: float = 0.2) -> tuple[float | None, float]:
     """Dominant wall yaw (degrees, [0, 90)) of keyframes from their horizontal line directions
-    (dominant_yaw of every frame's horizontal_line_yaws; frames with a non-finite pose are skipped)."""
+    (dominant_yaw of every frame's horizontal_line_yaws; frames with a non-finite pose are skipped).
+
+    ``room_yaw_deg``: the direction of the whole room (from frames across the sequence), kept wherever
+    the keyframes' lines support it: where their histogram at it reaches ``min_room_support`` of its
+    peak. A few keyframes see a turned table or crate as large as the walls they see; the room's
+    direction gives way only where their lines do not show it at all (a wing of the room at another
+    angle). Returns (yaw or None, the histogram's peak / median as in dominant_yaw)."""
     yaws, weights = [], []
     for color, K, T in zip(colors, Ks, poses):
         if not np.all(np.isfinite(T)):
@@ -76,7 +91,26 @@ def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
         y, w = horizontal_line_yaws(color, np.asarray(K, float), np.asarray(T, float))
         yaws.append(y)
         weights.append(w)
-    return dominant_yaw(yaws, weights, min_peak_ratio=min_peak_ratio, min_weight_px=min_weight_px)
+    yaw, ratio = dominant_yaw(yaws, weights, min_peak_ratio=min_peak_ratio, min_weight_px=min_weight_px)
+    if room_yaw_deg is not None and yaws and yaw_support(yaws, weights, room_yaw_deg) >= min_room_support:
+        return float(room_yaw_deg) % 90.0, ratio
+    return yaw, ratio
+
+
+def _smoothed_histogram(yaw: np.ndarray, wt: np.ndarray) -> np.ndarray:
+    """Length-weighted yaw histogram, 90 circular 1-degree bins, smoothed with a Gaussian of 1 bin."""
+    hist = np.bincount(np.floor(yaw).astype(int) % 90, weights=wt, minlength=90)
+    kernel = np.exp(-0.5 * (np.arange(-3, 4) / 1.0) ** 2)
+    return np.array([np.dot(kernel, np.take(hist, np.arange(i - 3, i + 4), mode="wrap")) for i in range(90)])
+
+
+def yaw_support(yaws: list[np.ndarray], weights: list[np.ndarray], yaw_deg: float) -> float:
+    """The smoothed line-yaw histogram at yaw_deg as a fraction of its peak (0 without any lines)."""
+    yaw, wt = np.concatenate(yaws), np.concatenate(weights)
+    if wt.sum() <= 0:
+        return 0.0
+    smooth = _smoothed_histogram(yaw, wt)
+    return float(smooth[int(math.floor(yaw_deg)) % 90] / max(smooth.max(), 1e-12))
 
 
 def dominant_yaw(yaws: list[np.ndarray], weights: list[np.ndarray], *, min_peak_ratio: float = 8.0,
@@ -91,9 +125,7 @@ def dominant_yaw(yaws: list[np.ndarray], weights: list[np.ndarray], *, min_peak_
     yaw, wt = np.concatenate(yaws), np.concatenate(weights)
     if wt.sum() <= 0:
         return None, 0.0
-    hist = np.bincount(np.floor(yaw).astype(int) % 90, weights=wt, minlength=90)
-    kernel = np.exp(-0.5 * (np.arange(-3, 4) / 1.0) ** 2)
-    smooth = np.array([np.dot(kernel, np.take(hist, np.arange(i - 3, i + 4), mode="wrap")) for i in range(90)])
+    smooth = _smoothed_histogram(yaw, wt)
     peak = int(np.argmax(smooth))
     ratio = float(smooth[peak] / max(np.median(smooth), 1e-9))
     diff = (yaw - (peak + 0.5) + 45.0) % 90.0 - 45.0
