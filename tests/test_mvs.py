@@ -178,6 +178,13 @@ def test_sweeps_in_threads_give_the_same_depth_as_one_after_the_other(textured_r
     assert sum(int((d > 0).sum()) for d in one.depth_maps) > 0.3 * one.depth_maps[0].size * N_KEYFRAMES
     for a, b in zip(one.depth_maps, three.depth_maps):
         assert np.array_equal(a, b)
+    # the refinement on finer images (fine_scale) runs per reference in the same threads
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    fine = [run_mvs(*args, config=MvsConfig(sweep_workers=k, fine_scale=2, planar_fill=PlanarFillConfig(enabled=False)))
+            for k in (1, 3)]
+    assert all(np.array_equal(a, b) for a, b in zip(*(r.depth_maps for r in fine)))
+    assert not all(np.array_equal(a, b) for a, b in zip(fine[0].depth_maps, one.depth_maps))
 
 
 def test_degenerate_inputs_return_zero_maps():

@@ -699,7 +699,8 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         hf, wf = f * h, f * w
         Kf = [torch.tensor(np.diag([wf / W0, hf / H0, 1.0]) @ K, dtype=dt, device=dev) for K in Ks_in]
         gray_f = {i: torch.from_numpy(_gray_float(colors[i], hf, wf)).to(dev) for i in used}
-        for r in refs:
+
+        def refined(r: int) -> _Best:
             nb = neighbours[r]
             rays_f = pixel_rays(Kf[r], hf, wf)
             rel = [torch.tensor(np.linalg.inv(poses_in[s]) @ poses_in[r], dtype=dt, device=dev) for s in nb]
@@ -712,7 +713,9 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             step = F.interpolate(b.step_inv.reshape(1, 1, h, w), scale_factor=f, mode="nearest")
             inv = _refine_fine(inv0.reshape(-1), step.reshape(-1), gray_f[r], srcs_f, cfg, min_d, max_d)
             inv = F.avg_pool2d(inv.reshape(1, 1, hf, wf), f).reshape(-1)  # back to the working grid
-            best[r] = _Best(1.0 / inv.clamp_min(1e-9), b.cost, b.second, b.border, b.step_inv)
+            return _Best(1.0 / inv.clamp_min(1e-9), b.cost, b.second, b.border, b.step_inv)
+
+        best = _map_refs(refined, refs, workers)
     timings["sweep_fine"] = time.perf_counter() - t0
 
     # filtering
