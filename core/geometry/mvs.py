@@ -655,7 +655,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if yaw_deg is None and cfg.wall_yaw_from_lines:
         yaw_deg, _ = wall_yaw_from_lines([colors[r] for r in refs], [Ks_in[r] for r in refs],
                                          [poses_in[r] for r in refs], room_yaw_deg=cfg.room_wall_yaw_deg,
-                                         min_room_support=cfg.room_yaw_min_support)
+                                         min_room_support=cfg.room_yaw_min_support, workers=workers)
         yaw_estimated = yaw_from_lines = yaw_deg is not None
         if yaw_deg is None and cfg.room_wall_yaw_deg is not None:
             yaw_deg = float(cfg.room_wall_yaw_deg) % 90.0

@@ -17,6 +17,7 @@ camera-to-world with OpenCV camera axes in the z-up world.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -74,8 +75,8 @@ def horizontal_line_yaws(color: np.ndarray, K: np.ndarray, pose: np.ndarray, *, 
 
 def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
                         min_peak_ratio: float = 8.0, min_weight_px: float = 400.0,
-                        room_yaw_deg: float | None = None,
-                        min_room_support: float = 0.2) -> tuple[float | None, float]:
+                        room_yaw_deg: float | None = None, min_room_support: float = 0.2,
+                        workers: int = 1) -> tuple[float | None, float]:
     """Dominant wall yaw (degrees, [0, 90)) of keyframes from their horizontal line directions
     (dominant_yaw of every frame's horizontal_line_yaws; frames with a non-finite pose are skipped).
 
@@ -83,14 +84,16 @@ def wall_yaw_from_lines(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
     the keyframes' lines support it: where their histogram at it reaches ``min_room_support`` of its
     peak. A few keyframes see a turned table or crate as large as the walls they see; the room's
     direction gives way only where their lines do not show it at all (a wing of the room at another
-    angle). Returns (yaw or None, the histogram's peak / median as in dominant_yaw)."""
-    yaws, weights = [], []
-    for color, K, T in zip(colors, Ks, poses):
-        if not np.all(np.isfinite(T)):
-            continue
-        y, w = horizontal_line_yaws(color, np.asarray(K, float), np.asarray(T, float))
-        yaws.append(y)
-        weights.append(w)
+    angle). ``workers``: threads for the frames' segments. Returns (yaw or None, the histogram's
+    peak / median as in dominant_yaw)."""
+    frames = [(color, np.asarray(K, float), np.asarray(T, float)) for color, K, T in zip(colors, Ks, poses)
+              if np.all(np.isfinite(T))]
+    if workers > 1 and len(frames) > 1:  # OpenCV's LSD releases the GIL
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planarrecon-lines") as pool:
+            found = list(pool.map(lambda f: horizontal_line_yaws(*f), frames))
+    else:
+        found = [horizontal_line_yaws(*f) for f in frames]
+    yaws, weights = [y for y, _ in found], [w for _, w in found]
     yaw, ratio = dominant_yaw(yaws, weights, min_peak_ratio=min_peak_ratio, min_weight_px=min_weight_px)
     if room_yaw_deg is not None and yaws and yaw_support(yaws, weights, room_yaw_deg) >= min_room_support:
         return float(room_yaw_deg) % 90.0, ratio
