@@ -391,3 +391,71 @@ def test_incremental_growth_equals_full_propagation_steps():
     seeds = (labels >= 0).sum()
     assert (full >= 0).sum() > 2 * seeds                                    # the walls did grow
     assert np.array_equal(propagate(full, *args), full)                     # ... to a fixed point: the early exit ran
+
+
+def test_closed_form_smallest_eigenpairs_match_lapack():
+    """The vectorised 3 x 3 solver of the PCA normals against numpy's eigh, degenerate matrices included."""
+    from planarrecon_blender.core.detect.normals import smallest_eigenpairs
+
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(3000, 3, 3))
+    a = a @ a.transpose(0, 2, 1)
+    rot, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    a[0] = 2.0 * np.eye(3)                                                  # isotropic
+    a[1] = rot @ np.diag([1e-7, 1.0, 1.0]) @ rot.T                          # a disc (a flat patch)
+    a[2] = rot @ np.diag([1e-7, 1e-7, 1.0]) @ rot.T                         # a line
+    a[3] = np.zeros((3, 3))
+    u = rng.normal(size=(50, 3))
+    a[4:54] = u[:, :, None] * u[:, None, :]                                 # rank 1
+    lam, vec = smallest_eigenpairs(a[:, 0, 0], a[:, 0, 1], a[:, 0, 2], a[:, 1, 1], a[:, 1, 2], a[:, 2, 2])
+    ref = np.linalg.eigh(a)[0][:, 0]
+    scale = np.maximum(np.abs(np.linalg.eigh(a)[0]).max(1), 1e-12)
+    assert np.all(np.abs(lam - ref) <= 1e-7 * scale)
+    assert np.allclose(np.linalg.norm(vec, axis=1), 1.0)
+    residual = np.linalg.norm(np.einsum("nij,nj->ni", a, vec) - lam[:, None] * vec, axis=1)
+    assert np.all(residual <= 1e-7 * scale)
+    assert abs(vec[1] @ rot[:, 0]) > 1 - 1e-12                              # the disc's normal
+    assert abs(vec[2] @ rot[:, 2]) < 1e-9                                   # orthogonal to the line
+
+
+def test_grouped_plane_fits_match_per_label_least_squares():
+    """fit_label_planes (all labels in one weighted pass) against one eigen-decomposition per label."""
+    from planarrecon_blender.core.detect.refit import fit_label_planes
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(600, 3)) * [2.0, 1.0, 0.01] + [100.0, -50.0, 3.0]   # far from the origin
+    labels = rng.integers(-1, 5, 600)
+    labels[labels == 3] = -1                                                 # label 3 empty
+    w = rng.uniform(0.0, 2.0, 600)
+    fit = fit_label_planes(x, labels, w, 5, orient_by=np.tile([0.0, 0.0, -1.0], (600, 1)))
+    for lab in range(5):
+        m = labels == lab
+        if not m.any():
+            assert fit.weight[lab] == 0
+            continue
+        mean = (w[m, None] * x[m]).sum(0) / w[m].sum()
+        cov = ((x[m] - mean) * w[m, None]).T @ (x[m] - mean) / w[m].sum()
+        evals, evecs = np.linalg.eigh(cov)
+        n = evecs[:, 0] if evecs[2, 0] < 0 else -evecs[:, 0]
+        assert np.allclose(fit.centroids[lab], mean, atol=1e-9)
+        assert np.allclose(fit.covariances[lab], cov, atol=1e-9)
+        assert np.allclose(fit.normals[lab], n, atol=1e-9)
+        assert abs(fit.offsets[lab] + n @ mean) < 1e-8
+
+
+def test_knn_with_duplicate_points_excludes_only_the_point_itself():
+    """A duplicate point may come before the point itself in the k-d tree's answer; it is still a
+    neighbour, and the point itself never is."""
+    from planarrecon_blender.core.detect.normals import knn_neighbourhoods
+
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 1, (200, 3))
+    x = np.concatenate([x, x[:20]])                                          # 20 duplicates
+    idx, dist = knn_neighbourhoods(x, 6, 0.5)
+    assert not (idx == np.arange(len(x))[:, None]).any()
+    assert all((idx[i] == 200 + i).any() and (idx[200 + i] == i).any() for i in range(20))
+    unique = x[:200]
+    idx_u, dist_u = knn_neighbourhoods(unique, 6, 0.5)
+    d_ref, i_ref = cKDTree(unique).query(unique, k=7, distance_upper_bound=0.5)
+    assert np.array_equal(idx_u, np.where(i_ref[:, 1:] < 200, i_ref[:, 1:], -1))
+    assert np.allclose(np.where(np.isfinite(dist_u), dist_u, -1), np.where(np.isfinite(d_ref[:, 1:]), d_ref[:, 1:], -1))

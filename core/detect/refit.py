@@ -30,7 +30,80 @@ class LabelPlanes:
 
     def distances(self, points: np.ndarray, labels: np.ndarray) -> np.ndarray:
         """Signed distance of each point to its label's plane, metres (labels must be >= 0)."""
-        return np.einsum("nc,nc->n", self.normals[labels], points) + self.offsets[labels]
+        return (np.einsum("nc,nc->n", np.take(self.normals, labels, axis=0), points)
+                + np.take(self.offsets, labels))
+
+
+@dataclass
+class LabelGroups:
+    """The labelled points of one labelling, grouped by label, with the per-point terms of their
+    plane fits, so that every reweighted fit of the same labelling (the robust refit) is one weighted
+    sum per label.
+
+    rows (M,): indices of the points with label >= 0, sorted by label (stable); labels (M,) their
+    labels; starts (L + 1,) where each label's rows begin; anchors (L, 3) one point of each label
+    (metres), about which the moments are taken (precision); terms (M, 10 or 13): 1, q, the six
+    products q_a q_b of q = point - anchor, and the orientation vectors when given.
+    """
+
+    rows: np.ndarray
+    labels: np.ndarray
+    starts: np.ndarray
+    anchors: np.ndarray
+    terms: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, labels: np.ndarray, n_labels: int,
+           orient_by: np.ndarray | None = None) -> "LabelGroups":
+        rows = np.flatnonzero(labels >= 0)
+        rows = rows[np.argsort(labels[rows], kind="stable")]
+        lab = labels[rows]
+        starts = np.searchsorted(lab, np.arange(n_labels + 1))
+        p = np.take(points, rows, axis=0).astype(np.float64)
+        anchors = np.zeros((n_labels, 3))
+        nonempty = starts[1:] > starts[:-1]
+        anchors[nonempty] = p[starts[:-1][nonempty]]
+        q = (p - np.take(anchors, lab, axis=0)).T                     # (3, M)
+        terms = np.empty((10 if orient_by is None else 13, len(rows)))
+        terms[0] = 1.0
+        terms[1:4] = q
+        for k, (i, j) in enumerate(_PAIRS):
+            np.multiply(q[i], q[j], out=terms[4 + k])
+        if orient_by is not None:
+            terms[10:13] = np.take(orient_by, rows, axis=0).T
+        return cls(rows, lab, starts, anchors, terms)
+
+    @property
+    def n_labels(self) -> int:
+        return len(self.starts) - 1
+
+    def sums(self, values: np.ndarray) -> np.ndarray:
+        """Per-label sums (L, C) of ``values`` (C, M), given in the order of ``rows``."""
+        out = np.zeros((self.n_labels, values.shape[0]))
+        nonempty = self.starts[1:] > self.starts[:-1]
+        if nonempty.any():
+            out[nonempty] = np.add.reduceat(values, self.starts[:-1][nonempty], axis=1).T
+        return out
+
+    def fit(self, weights: np.ndarray) -> LabelPlanes:
+        """Weighted least-squares planes of every label; ``weights`` (M,) in the order of ``rows``."""
+        n_labels = self.n_labels
+        s = self.sums(self.terms * weights[None, :])
+        wsum = s[:, 0]
+        safe = np.where(wsum > 0, wsum, 1.0)
+        mean_q = s[:, 1:4] / safe[:, None]
+        second = s[:, 4:10] / safe[:, None]
+        cov = np.empty((n_labels, 3, 3))
+        for k, (a, b) in enumerate(_PAIRS):
+            cov[:, a, b] = cov[:, b, a] = second[:, k] - mean_q[:, a] * mean_q[:, b]
+        evals, evecs = np.linalg.eigh(cov)
+        normals = evecs[:, :, 0].copy()
+        if self.terms.shape[0] > 10:
+            sign = np.sign(np.einsum("lc,lc->l", normals, s[:, 10:13]))
+            normals *= np.where(sign == 0, 1.0, sign)[:, None]
+        mean = self.anchors + mean_q
+        offsets = -np.einsum("lc,lc->l", normals, mean)
+        return LabelPlanes(normals, offsets, mean, cov, np.maximum(evals, 0.0), wsum)
 
 
 def fit_label_planes(points: np.ndarray, labels: np.ndarray, weights: np.ndarray, n_labels: int,
@@ -40,26 +113,8 @@ def fit_label_planes(points: np.ndarray, labels: np.ndarray, weights: np.ndarray
     Points with label < 0 or weight 0 are ignored. With ``orient_by`` (N, 3), each normal is flipped
     to agree with the weighted mean of those vectors over its label.
     """
-    m = (labels >= 0) & (weights > 0)
-    lab, w, p = labels[m], weights[m], points[m]
-    wsum = np.bincount(lab, weights=w, minlength=n_labels)
-    safe = np.where(wsum > 0, wsum, 1.0)
-    mean = np.stack([np.bincount(lab, weights=w * p[:, c], minlength=n_labels) for c in range(3)], 1) / safe[:, None]
-    # second moments about the label means (two-pass, for precision far from the origin)
-    q = p - mean[lab]
-    cov = np.zeros((n_labels, 3, 3))
-    for a, b in _PAIRS:
-        s = np.bincount(lab, weights=w * q[:, a] * q[:, b], minlength=n_labels) / safe
-        cov[:, a, b] = s
-        cov[:, b, a] = s
-    evals, evecs = np.linalg.eigh(cov)
-    normals = evecs[:, :, 0].copy()
-    if orient_by is not None:
-        ref = np.stack([np.bincount(lab, weights=w * orient_by[m, c], minlength=n_labels) for c in range(3)], 1)
-        sign = np.sign(np.einsum("lc,lc->l", normals, ref))
-        normals *= np.where(sign == 0, 1.0, sign)[:, None]
-    offsets = -np.einsum("lc,lc->l", normals, mean)
-    return LabelPlanes(normals, offsets, mean, cov, np.maximum(evals, 0.0), wsum)
+    g = LabelGroups.of(points, labels, n_labels, orient_by)
+    return g.fit(np.take(weights, g.rows).astype(np.float64))
 
 
 def robust_weights(residual_m: np.ndarray, huber_scale_m: float, trim_m: float) -> np.ndarray:
@@ -77,14 +132,12 @@ def fit_label_planes_robust(points: np.ndarray, labels: np.ndarray, weights: np.
 
     A label whose trimmed weight vanishes keeps its previous fit.
     """
-    fit = fit_label_planes(points, labels, weights, n_labels, orient_by)
-    has = labels >= 0
+    g = LabelGroups.of(points, labels, n_labels, orient_by)
+    w0 = np.take(weights, g.rows).astype(np.float64)
+    fit = g.fit(w0)
+    p, lab = np.take(points, g.rows, axis=0), g.labels
     for _ in range(iterations):
-        r = np.zeros(len(points))
-        r[has] = fit.distances(points[has], labels[has])
-        w = weights * robust_weights(r, huber_scale_m, trim_m)
-        w[~has] = 0.0
-        new = fit_label_planes(points, labels, w, n_labels, orient_by)
+        new = g.fit(w0 * robust_weights(fit.distances(p, lab), huber_scale_m, trim_m))
         keep = new.weight <= 0
         for name in ("normals", "offsets", "centroids", "covariances", "eigenvalues"):
             getattr(new, name)[keep] = getattr(fit, name)[keep]
@@ -137,8 +190,10 @@ def planarity(points: np.ndarray, point_normals: np.ndarray, normal_usable: np.n
     u_axis, v_axis = plane_basis(normal)
     c = points - points.mean(0)
     uv = np.stack([c @ u_axis, c @ v_axis], 1)
-    cells = np.unique(np.floor(uv / cell_m).astype(np.int64), axis=0)
-    area = float(len(cells) * cell_m * cell_m)
+    cells = np.floor(uv / cell_m).astype(np.int64)
+    cells -= cells.min(0) if len(cells) else 0
+    n_cells = len(np.unique(cells[:, 0] * (int(cells[:, 1].max(initial=0)) + 1) + cells[:, 1]))
+    area = float(n_cells * cell_m * cell_m)
     width = float(np.sqrt(12.0 * max(np.linalg.eigvalsh(uv.T @ uv / max(len(uv), 1))[0], 0.0)))
     kappa = 0.0
     use = normal_usable

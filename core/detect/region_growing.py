@@ -69,6 +69,19 @@ def split_disconnected(labels: np.ndarray, pi: np.ndarray, pj: np.ndarray, min_s
     return components(len(labels), pi, pj, same, labels >= 0, min_size)
 
 
+def neighbour_table(nbr_idx: np.ndarray, nbr_ok: np.ndarray) -> np.ndarray:
+    """(N, K) neighbour indices with N (one past the last point) where ``nbr_ok`` is False: a lookup
+    into any per-point array extended by one "no neighbour" entry (see _extended)."""
+    n = len(nbr_idx)
+    dtype = np.int32 if n < 2 ** 31 - 1 else np.int64
+    return np.where(nbr_ok, nbr_idx, n).astype(dtype)
+
+
+def _extended(values: np.ndarray, fill) -> np.ndarray:
+    """``values`` (N,) with one more entry ``fill``, for lookups through a neighbour_table."""
+    return np.concatenate([values, np.asarray([fill], values.dtype)])
+
+
 def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, points: np.ndarray,
               pca_normals: np.ndarray, input_normals: np.ndarray, flat: np.ndarray, fit: LabelPlanes,
               plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float,
@@ -83,16 +96,24 @@ def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, point
     adjacent points, so separated coplanar surfaces stay apart. ``rows``: only these points are
     re-evaluated (the others keep their label); None = all.
     """
+    return _propagate(labels, neighbour_table(nbr_idx, nbr_ok), points, pca_normals, input_normals, flat, fit,
+                      plane_ok, distance_m, cos_normal, own_bonus_m, rows)
+
+
+def _propagate(labels, table, points, pca_normals, input_normals, flat, fit: LabelPlanes, plane_ok,
+               distance_m: float, cos_normal: float, own_bonus_m: float, rows: np.ndarray | None) -> np.ndarray:
+    """propagate over a neighbour_table."""
     rows = np.arange(len(labels)) if rows is None else rows
     new = labels.copy()
     if len(rows) == 0:
         return new
-    ok_r = nbr_ok[rows]
-    nb_lab = np.where(ok_r, labels[np.where(ok_r, nbr_idx[rows], 0)], -1)
-    own = labels[rows]
-    # interior points (every neighbour shares their label) only re-test their own plane
-    frontier = (own < 0) | ((nb_lab >= 0) & (nb_lab != own[:, None])).any(1)
-    inner = np.flatnonzero(~frontier)
+    nb_lab = np.take(_extended(labels, -1), np.take(table, rows, axis=0))     # (R, K), -1: none / free
+    own = np.take(labels, rows)
+    labelled_nb = nb_lab >= 0
+    # interior points (every neighbour shares their label) only re-test their own plane; free points
+    # without a labelled neighbour have nothing to test and stay free
+    frontier = np.where(own >= 0, (labelled_nb & (nb_lab != own[:, None])).any(1), labelled_nb.any(1))
+    inner = np.flatnonzero(~frontier & (own >= 0))
     if len(inner):
         fits = _fits(own[inner][:, None], rows[inner], points, pca_normals, input_normals, flat, fit, plane_ok,
                      distance_m, cos_normal)[1][:, 0]
@@ -116,15 +137,16 @@ def grow(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, points: np
     """``steps`` propagation steps against fixed planes. A point's step depends only on its own and its
     neighbours' labels, so after the first step only the points where one of those changed are
     re-evaluated (the same result as evaluating all), and a step that changes nothing ends the growth."""
+    table = neighbour_table(nbr_idx, nbr_ok)
     rows = None
     for _ in range(max(1, steps)):
-        new = propagate(labels, nbr_idx, nbr_ok, points, pca_normals, input_normals, flat, fit, plane_ok,
-                        distance_m, cos_normal, own_bonus_m, rows)
+        new = _propagate(labels, table, points, pca_normals, input_normals, flat, fit, plane_ok,
+                         distance_m, cos_normal, own_bonus_m, rows)
         changed = new != labels
         labels = new
         if not changed.any():
             break
-        rows = np.flatnonzero(changed | (nbr_ok & changed[nbr_idx]).any(1))
+        rows = np.flatnonzero(changed | np.take(_extended(changed, False), table).any(1))
     return labels
 
 
@@ -167,13 +189,14 @@ def _fits(cand: np.ndarray, idx: np.ndarray, points, pca_normals, input_normals,
     """Distance of points ``idx`` to the candidate planes ``cand`` (F, C) and whether each candidate passes."""
     valid = cand >= 0
     safe = np.where(valid, cand, 0)
-    valid &= plane_ok[safe]
-    pn = fit.normals[safe]                                                  # (F, C, 3)
-    p, ni, npca = points[idx], input_normals[idx], pca_normals[idx]
-    dist = np.abs(pn[..., 0] * p[:, 0:1] + pn[..., 1] * p[:, 1:2] + pn[..., 2] * p[:, 2:3] + fit.offsets[safe])
-    cos_in = pn[..., 0] * ni[:, 0:1] + pn[..., 1] * ni[:, 1:2] + pn[..., 2] * ni[:, 2:3]
-    cos_pca = pn[..., 0] * npca[:, 0:1] + pn[..., 1] * npca[:, 1:2] + pn[..., 2] * npca[:, 2:3]
-    ok = valid & (dist < distance_m) & (cos_in > cos_normal) & ((cos_pca > cos_normal) | ~flat[idx][:, None])
+    valid &= np.take(plane_ok, safe)
+    # per coordinate (contiguous (F, C) planes: faster than strided (F, C, 3) arithmetic)
+    pn = [np.take(np.ascontiguousarray(fit.normals[:, c]), safe) for c in range(3)]   # 3 x (F, C)
+    p, ni, npca = (np.take(a, idx, axis=0) for a in (points, input_normals, pca_normals))
+    dist = np.abs(pn[0] * p[:, 0:1] + pn[1] * p[:, 1:2] + pn[2] * p[:, 2:3] + np.take(fit.offsets, safe))
+    cos_in = pn[0] * ni[:, 0:1] + pn[1] * ni[:, 1:2] + pn[2] * ni[:, 2:3]
+    cos_pca = pn[0] * npca[:, 0:1] + pn[1] * npca[:, 1:2] + pn[2] * npca[:, 2:3]
+    ok = valid & (dist < distance_m) & (cos_in > cos_normal) & ((cos_pca > cos_normal) | ~np.take(flat, idx)[:, None])
     return dist, ok
 
 
