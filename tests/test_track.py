@@ -228,7 +228,8 @@ def test_detection_and_tracking_end_to_end():
         assert angle_deg(p.normal, f.normal) < 2.0 and abs(p.offset - f.offset) < 0.02
 
 
-def test_voxel_hash_round_trip_with_negative_coordinates():
+def test_voxel_hash_round_trip_with_negative_coordinates(monkeypatch):
+    from planarrecon_blender.core.track import voxel_grid
     from planarrecon_blender.core.track.voxel_grid import NEIGHBOURHOOD_27, BlockVoxelGrid, pack, unpack
     rng = np.random.default_rng(0)
     coords = np.unique(rng.integers(-70, 70, size=(3000, 3)), axis=0)
@@ -242,6 +243,10 @@ def test_voxel_hash_round_trip_with_negative_coordinates():
     around = grid.owners_around(probe)
     expect = np.array([[table.get(tuple((p + o).tolist()), 0) for o in NEIGHBOURHOOD_27] for p in probe])
     assert np.array_equal(around, expect)
+    # the same through the block lookup that serves voxels spread too wide for a dense box
+    monkeypatch.setattr(voxel_grid, "_DENSE_MAX_VOXELS", 0)
+    assert np.array_equal(grid.owners_around(probe), expect)
+    monkeypatch.undo()
     grid.assign(coords[:100], 0)
     assert (grid.lookup(coords[:100]) == 0).all() and np.array_equal(grid.lookup(coords[100:]), ids[100:])
 

@@ -140,8 +140,10 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
     accepted = np.zeros(0, bool)
     if (labels >= 0).any():
         fit = refit(labels)
-        labels = merge_coplanar(labels, pi, pj, x, fit, cos_merge, config.merge_distance_m, min_contact=2)
-        fit = refit(labels)
+        merged = merge_coplanar(labels, pi, pj, x, fit, cos_merge, config.merge_distance_m, min_contact=2)
+        if not np.array_equal(merged, labels):
+            labels = merged
+            fit = refit(labels)
         accepted = _accepted(labels, fit, x, pca_n, flat, config, vs)
         if config.absorb_steps > 0 and accepted.any():
             # 5. absorption: rough surface (far, noisy depth) next to an accepted plane, whose fine normals

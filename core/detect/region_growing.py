@@ -6,7 +6,7 @@ or point pairs; labels are int64 with -1 = unassigned.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .refit import LabelPlanes
@@ -55,17 +55,27 @@ def compact(labels: np.ndarray, min_size: int = 1) -> np.ndarray:
 def components(n: int, pi: np.ndarray, pj: np.ndarray, edge_mask: np.ndarray, node_mask: np.ndarray,
                min_size: int) -> np.ndarray:
     """Connected components of the nodes in ``node_mask`` over the masked edges; smaller ones -> -1."""
-    keep = edge_mask & node_mask[pi] & node_mask[pj]
-    g = coo_matrix((np.ones(int(keep.sum()), np.int8), (pi[keep], pj[keep])), shape=(n, n))
-    _, lab = connected_components(g, directed=True, connection="weak")
+    keep = edge_mask & np.take(node_mask, pi) & np.take(node_mask, pj)
+    _, lab = connected_components(_graph(n, pi[keep], pj[keep]), directed=True, connection="weak")
     lab = lab.astype(np.int64)
     lab[~node_mask] = -1
     return compact(lab, min_size)
 
 
+def _graph(n: int, pi: np.ndarray, pj: np.ndarray) -> csr_matrix:
+    """The (n, n) sparse graph of the edges pi -> pj, built directly in CSR form when pi is ascending
+    (as adjacency_pairs gives it: no sort)."""
+    if len(pi) > 1 and not (pi[1:] >= pi[:-1]).all():
+        order = np.argsort(pi, kind="stable")
+        pi, pj = pi[order], pj[order]
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(pi, minlength=n), out=indptr[1:])
+    return csr_matrix((np.ones(len(pi), np.int8), pj, indptr), shape=(n, n))
+
+
 def split_disconnected(labels: np.ndarray, pi: np.ndarray, pj: np.ndarray, min_size: int) -> np.ndarray:
     """Give every spatially connected part of a label its own label; parts under ``min_size`` -> -1."""
-    same = labels[pi] == labels[pj]
+    same = np.take(labels, pi) == np.take(labels, pj)
     return components(len(labels), pi, pj, same, labels >= 0, min_size)
 
 

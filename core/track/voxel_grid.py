@@ -15,6 +15,9 @@ BLOCK = 1 << BLOCK_BITS
 _MASK = BLOCK - 1
 _OFF = 1 << 20          # coordinates are packed in 21 bits each: +-2^20 voxels (+-42 km at 4 cm)
 
+#: owners_around copies the box around its voxels into a dense array up to this many voxels (4 bytes each)
+_DENSE_MAX_VOXELS = 1 << 23
+
 #: the 26 neighbours and the voxel itself, (27, 3) int64
 NEIGHBOURHOOD_27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
 
@@ -88,10 +91,39 @@ class BlockVoxelGrid:
         coords = np.asarray(coords, np.int64).reshape(-1, 3)
         if len(coords) == 0 or not self._blocks:
             return np.zeros((len(coords), 27), np.int32)
-        # the blocks that can hold a neighbour: those of the voxels, dilated by one block
+        lo = coords.min(0) - 1
+        shape = coords.max(0) + 2 - lo
+        if int(np.prod(shape)) <= _DENSE_MAX_VOXELS:
+            # a dense copy of the box around the voxels: the 27 lookups become index arithmetic
+            dense = self._dense(lo, shape)
+            flat = ((coords[:, 0] - lo[0]) * shape[1] + (coords[:, 1] - lo[1])) * shape[2] + (coords[:, 2] - lo[2])
+            deltas = (NEIGHBOURHOOD_27[:, 0] * shape[1] + NEIGHBOURHOOD_27[:, 1]) * shape[2] + NEIGHBOURHOOD_27[:, 2]
+            return np.take(dense, flat[:, None] + deltas[None, :])
+        # a wide spread of voxels: the blocks that can hold a neighbour (those of the voxels, dilated
+        # by one block)
         centre_blocks = unpack(np.unique(pack(coords >> BLOCK_BITS)))
         ub = np.unique(pack((centre_blocks[:, None, :] + NEIGHBOURHOOD_27[None]).reshape(-1, 3)))
         stack = self._stack(ub)
         nb = (coords[:, None, :] + NEIGHBOURHOOD_27[None, :, :]).reshape(-1, 3)
         rows = np.searchsorted(ub, pack(nb >> BLOCK_BITS))
         return stack[rows, self._local_index(nb)].reshape(len(coords), 27)
+
+    def _dense(self, lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
+        """The plane ids of the voxel box [lo, lo + shape) as a flat (prod(shape),) int32 array (C order)."""
+        dense = np.zeros(tuple(int(s) for s in shape), np.int32)
+        b_lo = lo >> BLOCK_BITS
+        b_hi = (lo + shape - 1) >> BLOCK_BITS
+        grid = np.stack(np.meshgrid(*[np.arange(b_lo[a], b_hi[a] + 1) for a in range(3)], indexing="ij"), -1)
+        blocks = grid.reshape(-1, 3)
+        for b, key in zip(blocks, pack(blocks).tolist()):
+            block = self._blocks.get(key)
+            if block is None:
+                continue
+            origin = b << BLOCK_BITS
+            src_lo = np.maximum(lo - origin, 0)
+            src_hi = np.minimum(lo + shape - origin, BLOCK)
+            d0 = origin + src_lo - lo
+            d1 = d0 + src_hi - src_lo
+            dense[d0[0]:d1[0], d0[1]:d1[1], d0[2]:d1[2]] = \
+                block.reshape(BLOCK, BLOCK, BLOCK)[src_lo[0]:src_hi[0], src_lo[1]:src_hi[1], src_lo[2]:src_hi[2]]
+        return dense.reshape(-1)
