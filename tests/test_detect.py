@@ -459,3 +459,37 @@ def test_knn_with_duplicate_points_excludes_only_the_point_itself():
     d_ref, i_ref = cKDTree(unique).query(unique, k=7, distance_upper_bound=0.5)
     assert np.array_equal(idx_u, np.where(i_ref[:, 1:] < 200, i_ref[:, 1:], -1))
     assert np.allclose(np.where(np.isfinite(dist_u), dist_u, -1), np.where(np.isfinite(d_ref[:, 1:]), d_ref[:, 1:], -1))
+
+
+def test_components_do_not_depend_on_the_order_of_the_pairs():
+    """The graph is built in CSR form directly from ascending pairs; other orders are sorted first."""
+    from planarrecon_blender.core.detect.region_growing import components
+
+    rng = np.random.default_rng(3)
+    n = 300
+    pi, pj = rng.integers(0, n, 400), rng.integers(0, n, 400)
+    lo, hi = np.minimum(pi, pj), np.maximum(pi, pj)
+    key = np.unique(lo * n + hi)
+    pi, pj = key // n, key % n                                          # ascending, as adjacency_pairs gives
+    edge = rng.random(len(pi)) < 0.7
+    node = rng.random(n) < 0.9
+    ref = components(n, pi, pj, edge, node, 2)
+    perm = rng.permutation(len(pi))
+    assert np.array_equal(components(n, pi[perm], pj[perm], edge[perm], node, 2), ref)
+    # the same partition as a plain union-find over the kept edges
+    parent = np.arange(n)
+
+    def root(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+    for a, b, e in zip(pi, pj, edge):
+        if e and node[a] and node[b]:
+            parent[root(a)] = root(b)
+    roots = np.array([root(a) for a in range(n)])
+    sizes = np.bincount(roots[node], minlength=n)
+    for a in range(n):
+        for b in range(a + 1, n):
+            if ref[a] >= 0 and ref[b] >= 0:
+                assert (ref[a] == ref[b]) == (roots[a] == roots[b])
+        assert (ref[a] >= 0) == (node[a] and sizes[roots[a]] >= 2)
