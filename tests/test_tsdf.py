@@ -125,3 +125,29 @@ def test_pack_unpack_roundtrip_with_negative_coords():
     assert torch.equal(unpack_keys(pack_coords(c)), c)
     # a step along z changes the key by one
     assert (pack_coords(c + torch.tensor([0, 0, 1])) - pack_coords(c)).tolist() == [1, 1, 1, 1]
+
+
+
+@pytest.mark.parametrize("band", [0, 2])
+def test_dense_box_allocation_equals_the_sparse_keys(monkeypatch, band):
+    """Allocation on a dense grid of the fragment box gives the volume of the sorted sparse keys (the
+    same voxels, values and order), also where the box cuts the surface."""
+    from planarrecon_blender.core.geometry import tsdf as tsdf_module
+
+    quads = room_scene(seed=2)
+    w, h = 160, 120
+    K = intrinsics(w, h)
+    poses = orbit_poses(60)[:4]
+    views = [DepthView(render(quads, K, p, w, h)[1], K, p) for p in poses]
+    full = fragment_bounds(poses, [K] * 4, [(w, h)] * 4, MAX_DEPTH, VOXEL)
+    mid_x = int(np.median(integrate_tsdf(views, VOXEL, TRUNC, MAX_DEPTH, full).coords[:, 0]))
+    cut = type(full)(np.array([mid_x, full.lo[1], full.lo[2]]), full.hi, VOXEL)   # cuts the room's surface
+    for bounds in (full, cut):
+        dense = integrate_tsdf(views, VOXEL, TRUNC, MAX_DEPTH, bounds, band_voxels=band)
+        monkeypatch.setattr(tsdf_module, "_DENSE_BOX_MAX_VOXELS", 0)
+        sparse = integrate_tsdf(views, VOXEL, TRUNC, MAX_DEPTH, bounds, band_voxels=band)
+        monkeypatch.undo()
+        assert len(dense) > 500
+        assert np.array_equal(dense.coords, sparse.coords)
+        assert np.array_equal(dense.tsdf, sparse.tsdf) and np.array_equal(dense.weight, sparse.weight)
+        assert dense.stats["allocated_voxels"] == sparse.stats["allocated_voxels"]

@@ -34,6 +34,12 @@ _MASK = (1 << _BITS) - 1
 #: key increment of one voxel step along x, y, z
 AXIS_STRIDES = (1 << (2 * _BITS), 1 << _BITS, 1)
 
+#: voxel x view samples handled at once while integrating (bounds the temporary memory)
+_SAMPLES_PER_CHUNK = 1 << 20
+#: allocation on a dense occupancy grid of the fragment box (plus the band) up to this many voxels (one
+#: byte each); larger boxes use the sorted sparse keys
+_DENSE_BOX_MAX_VOXELS = 1 << 24
+
 
 def pack_coords(coords: torch.Tensor) -> torch.Tensor:
     """(M, 3) int64 voxel coords -> (M,) int64 keys; a step along axis a adds ``AXIS_STRIDES[a]``."""
@@ -147,11 +153,19 @@ def _view_batches(views: list[DepthView], dev: torch.device, voxel_size_m: float
 def _surface_voxel_keys(b: _ViewBatch, voxel_size_m: float) -> torch.Tensor:
     """Unique keys of the voxels holding the back-projected valid pixels of a view batch (every
     ``b.stride``-th pixel along rows and columns)."""
+    coords = _surface_voxel_coords(b, voxel_size_m)
+    return torch.unique(pack_coords(coords)) if coords.shape[0] else torch.zeros(0, dtype=torch.int64,
+                                                                                 device=b.depth.device)
+
+
+def _surface_voxel_coords(b: _ViewBatch, voxel_size_m: float) -> torch.Tensor:
+    """Voxel coordinates (N, 3) int64 of the back-projected valid pixels of a view batch (every
+    ``b.stride``-th pixel along rows and columns), repeated where pixels share a voxel."""
     s = b.stride
     sub = b.depth[:, ::s, ::s]  # (V, hs, ws)
     valid = (sub > 0).reshape(sub.shape[0], -1)
     if not bool(valid.any()):
-        return torch.zeros(0, dtype=torch.int64, device=b.depth.device)
+        return torch.zeros((0, 3), dtype=torch.int64, device=b.depth.device)
     n_views, hs, ws = sub.shape
     dt = torch.float64
     cols = torch.arange(ws, device=sub.device, dtype=dt) * s + PIXEL_CENTRE_OFFSET
@@ -162,8 +176,37 @@ def _surface_voxel_keys(b: _ViewBatch, voxel_size_m: float) -> torch.Tensor:
     cam = torch.stack([xn[:, None, :] * z, yn[:, :, None] * z, z], dim=1).reshape(n_views, 3, -1)
     world = torch.bmm(b.R, cam) + b.t[:, :, None]  # (V, 3, hs*ws)
     pts = world.permute(0, 2, 1)[valid]  # (N, 3) valid pixels only
-    coords = torch.round(pts / voxel_size_m).to(torch.int64)
-    return torch.unique(pack_coords(coords))
+    return torch.round(pts / voxel_size_m).to(torch.int64)
+
+
+def _allocate_in_box(batches: list[_ViewBatch], voxel_size_m: float, lo: np.ndarray, hi: np.ndarray,
+                     band_voxels: int) -> tuple[torch.Tensor, int]:
+    """The voxels of the box lo <= c <= hi within ``band_voxels`` (a cube) of a surface voxel, as
+    (M, 3) int64 coordinates in ascending key order, and the number of surface voxels within the band
+    of the box: the result of the sparse allocation, on a dense occupancy grid of the box (no sort)."""
+    dev = batches[0].depth.device
+    b = int(max(band_voxels, 0))
+    lo_t = torch.as_tensor(np.asarray(lo) - b, dtype=torch.int64, device=dev)
+    shape = torch.as_tensor(np.asarray(hi) - np.asarray(lo) + 1 + 2 * b, dtype=torch.int64, device=dev)
+    occupied = torch.zeros(tuple(int(s) for s in shape), dtype=torch.bool, device=dev)
+    for batch in batches:
+        c = _surface_voxel_coords(batch, voxel_size_m) - lo_t
+        c = c[((c >= 0) & (c < shape)).all(dim=1)]
+        occupied[c[:, 0], c[:, 1], c[:, 2]] = True
+    n_surface = int(occupied.sum().item())
+    grid = occupied
+    for axis in range(3):                       # the cube, one axis at a time: OR of shifted copies
+        out = grid.clone()
+        n = grid.shape[axis]
+        for step in range(1, b + 1):
+            if step >= n:
+                break
+            out.narrow(axis, step, n - step).logical_or_(grid.narrow(axis, 0, n - step))
+            out.narrow(axis, 0, n - step).logical_or_(grid.narrow(axis, step, n - step))
+        grid = out
+    inner = grid[b:grid.shape[0] - b, b:grid.shape[1] - b, b:grid.shape[2] - b]
+    coords = torch.nonzero(inner) + torch.as_tensor(np.asarray(lo), dtype=torch.int64, device=dev)
+    return coords, n_surface
 
 
 def dilate_keys(keys: torch.Tensor, radius_voxels: int) -> torch.Tensor:
@@ -176,25 +219,25 @@ def dilate_keys(keys: torch.Tensor, radius_voxels: int) -> torch.Tensor:
     return keys
 
 
-def _sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor, discontinuity_m: float) -> torch.Tensor:
-    """Depth of views (V, H, W) at continuous pixel-centre coordinates u, v (V, C) (pixel centre =
-    integer), float32 (V, C).
+def _sample_depth_at(depth: torch.Tensor, view: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                     discontinuity_m: float) -> torch.Tensor:
+    """Depth of views (V, H, W) at samples (S,) given as view index and continuous pixel-centre
+    coordinates u, v (pixel centre = integer) inside the image (-0.5 < u < W - 0.5, -0.5 < v < H - 0.5),
+    float32 (S,).
 
     Bilinear where all four neighbours are valid (> 0) and within ``discontinuity_m`` of each
-    other, nearest pixel elsewhere; 0 outside the image or where invalid.
+    other, nearest pixel elsewhere; 0 where invalid.
     """
     n_views, h, w = depth.shape
     flat = depth.reshape(-1)
-    base = (torch.arange(n_views, device=depth.device, dtype=torch.int64) * (h * w))[:, None]
+    base = view * (h * w)
 
     def at(row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
         return flat[base + row * w + col]
 
-    inside = (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
     un = torch.clamp(torch.round(u), 0, w - 1).to(torch.int64)
     vn = torch.clamp(torch.round(v), 0, h - 1).to(torch.int64)
-    d_near = torch.where(inside, at(vn, un), torch.zeros_like(u))
-
+    d_near = at(vn, un)
     u0f, v0f = torch.floor(u), torch.floor(v)
     fu, fv = u - u0f, v - v0f
     u0 = torch.clamp(u0f, 0, w - 1).to(torch.int64)
@@ -204,30 +247,38 @@ def _sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor, discont
     d00, d01, d10, d11 = at(v0, u0), at(v0, u1), at(v1, u0), at(v1, u1)
     lo = torch.minimum(torch.minimum(d00, d01), torch.minimum(d10, d11))
     hi = torch.maximum(torch.maximum(d00, d01), torch.maximum(d10, d11))
-    ok = (inside & (u0f >= 0) & (v0f >= 0) & (u0f + 1 <= w - 1) & (v0f + 1 <= h - 1)
+    ok = ((u0f >= 0) & (v0f >= 0) & (u0f + 1 <= w - 1) & (v0f + 1 <= h - 1)
           & (lo > 0) & ((hi - lo) < discontinuity_m))
     d_bi = (d00 * (1 - fu) * (1 - fv) + d01 * fu * (1 - fv) + d10 * (1 - fu) * fv + d11 * fu * fv)
     return torch.where(ok, d_bi, d_near)
 
 
-#: voxel x view samples handled at once while integrating (bounds the temporary memory)
-_SAMPLES_PER_CHUNK = 1 << 20
-
 
 def _integrate_batch(b: _ViewBatch, pts: torch.Tensor, truncation_m: float, min_depth_m: float):
     """Sum of truncated observations and number of observations of voxels ``pts`` (C, 3) float64
-    world metres over the views of a batch: (obs_sum (C,) float64, count (C,) float64)."""
-    cam = torch.matmul(pts[None, :, :] - b.t[:, None, :], b.R)  # (V, C, 3): R^T (p - t) per view
-    z = cam[..., 2]
+    world metres over the views of a batch: (obs_sum (C,) float64, count (C,) float64).
+
+    Only the (view, voxel) pairs in front of the camera and inside its image sample the depth map."""
+    rel = [pts[None, :, a] - b.t[:, a, None] for a in range(3)]                 # (V, C) each
+    # R^T (p - t) per view, written out (a batched 3 x 3 product is slow on CPU)
+    x, y, z = (rel[0] * b.R[:, 0, c, None] + rel[1] * b.R[:, 1, c, None] + rel[2] * b.R[:, 2, c, None]
+               for c in range(3))
+    n_views, h, w = b.depth.shape
     front = z > min_depth_m
     zs = torch.where(front, z, torch.ones_like(z))
-    u = (b.fx[:, None] * cam[..., 0] / zs + b.cx[:, None] - PIXEL_CENTRE_OFFSET).to(torch.float32)
-    v = (b.fy[:, None] * cam[..., 1] / zs + b.cy[:, None] - PIXEL_CENTRE_OFFSET).to(torch.float32)
-    d = _sample_depth(b.depth, u, v, discontinuity_m=truncation_m)
-    sdf = d.to(torch.float64) - z
-    upd = front & (d > 0) & (sdf >= -truncation_m)
+    u = (b.fx[:, None] * x / zs + b.cx[:, None] - PIXEL_CENTRE_OFFSET).to(torch.float32)
+    v = (b.fy[:, None] * y / zs + b.cy[:, None] - PIXEL_CENTRE_OFFSET).to(torch.float32)
+    seen = front & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+    view, voxel = torch.nonzero(seen, as_tuple=True)
+    d = _sample_depth_at(b.depth, view, u[view, voxel], v[view, voxel], discontinuity_m=truncation_m)
+    sdf = d.to(torch.float64) - z[view, voxel]
+    upd = (d > 0) & (sdf >= -truncation_m)
     obs = torch.clamp(sdf / truncation_m, max=1.0)
-    return torch.where(upd, obs, torch.zeros_like(obs)).sum(dim=0), upd.to(torch.float64).sum(dim=0)
+    obs_sum = torch.zeros(pts.shape[0], dtype=torch.float64, device=pts.device)
+    count = torch.zeros(pts.shape[0], dtype=torch.float64, device=pts.device)
+    obs_sum.index_add_(0, voxel[upd], obs[upd])
+    count.index_add_(0, voxel[upd], torch.ones_like(obs[upd]))
+    return obs_sum, count
 
 
 def integrate_tsdf(views: list[DepthView], voxel_size_m: float, truncation_m: float, max_depth_m: float,
@@ -247,6 +298,10 @@ def integrate_tsdf(views: list[DepthView], voxel_size_m: float, truncation_m: fl
     batches = _view_batches(views, dev, vs, min_depth_m, max_depth_m) if views else []
 
     # 1. allocate: voxels of observed surface points, dilated into a band, clipped to the box
+    if batches and bounds is not None and \
+            int(np.prod(np.asarray(bounds.hi) - np.asarray(bounds.lo) + 1 + 2 * band_voxels)) <= _DENSE_BOX_MAX_VOXELS:
+        coords, n_surface = _allocate_in_box(batches, vs, bounds.lo, bounds.hi, int(band_voxels))
+        return _fuse(batches, coords, vs, trunc, min_depth_m, bounds, {"surface_voxels": n_surface})
     key_sets = [_surface_voxel_keys(b, vs) for b in batches]
     surface_keys = torch.unique(torch.cat(key_sets)) if key_sets else torch.zeros(0, dtype=torch.int64, device=dev)
     stats = {"surface_voxels": int(surface_keys.numel())}
@@ -259,9 +314,18 @@ def integrate_tsdf(views: list[DepthView], voxel_size_m: float, truncation_m: fl
         lo = torch.as_tensor(bounds.lo, dtype=torch.int64, device=dev)
         hi = torch.as_tensor(bounds.hi, dtype=torch.int64, device=dev)
         coords = coords[((coords >= lo) & (coords <= hi)).all(dim=1)]
-    stats["allocated_voxels"] = int(coords.shape[0])
+    return _fuse(batches, coords, vs, trunc, min_depth_m, bounds, stats)
 
-    # 2. integrate every view into every allocated voxel, in chunks of voxels
+
+def _fuse(batches: list[_ViewBatch], coords: torch.Tensor, vs: float, trunc: float, min_depth_m: float,
+          bounds: FragmentBounds | None, stats: dict) -> SparseVolume:
+    """Integrate every view into every allocated voxel ``coords`` (M, 3), in chunks of voxels."""
+    dev = coords.device
+    stats["allocated_voxels"] = int(coords.shape[0])
+    if coords.shape[0] == 0:
+        vol = SparseVolume.empty(vs, trunc, bounds)
+        vol.stats = {**stats, "observed_voxels": 0}
+        return vol
     obs_sum = torch.zeros(coords.shape[0], dtype=torch.float64, device=dev)
     count = torch.zeros(coords.shape[0], dtype=torch.float64, device=dev)
     for b in batches:
