@@ -113,11 +113,14 @@ def propagate(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, point
 def _propagate(labels, table, points, pca_normals, input_normals, flat, fit: LabelPlanes, plane_ok,
                distance_m: float, cos_normal: float, own_bonus_m: float, rows: np.ndarray | None) -> np.ndarray:
     """propagate over a neighbour_table."""
-    rows = np.arange(len(labels)) if rows is None else rows
     new = labels.copy()
+    if rows is None:
+        rows, nb_rows = np.arange(len(labels)), table
+    else:
+        nb_rows = np.take(table, rows, axis=0)
     if len(rows) == 0:
         return new
-    nb_lab = np.take(_extended(labels, -1), np.take(table, rows, axis=0))     # (R, K), -1: none / free
+    nb_lab = np.take(_extended(labels, -1), nb_rows)                          # (R, K), -1: none / free
     own = np.take(labels, rows)
     labelled_nb = nb_lab >= 0
     # interior points (every neighbour shares their label) only re-test their own plane; free points
