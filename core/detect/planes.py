@@ -37,7 +37,7 @@ from ..errors import InputError
 from .normals import knn_neighbourhoods, pca_normals, pca_normals_at, voxel_downsample
 from .refit import fit_label_planes_robust, planarity
 from .region_growing import (absorb, adjacency_pairs, compact, components, grow, merge_coplanar,
-                             split_disconnected, split_nonplanar, strict_edges)
+                             neighbour_table, split_disconnected, split_nonplanar, strict_edges)
 
 
 @dataclass
@@ -98,6 +98,7 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
     r_adj = config.adjacency_radius_voxels * vs
     nbr_ok = (nbr_idx >= 0) & (nbr_dist <= r_adj)
     pi, pj = adjacency_pairs(nbr_idx, nbr_dist, r_adj)
+    table = neighbour_table(nbr_idx, nbr_ok)
     flat = variation < config.seed_max_variation
     seed_edges = strict_edges(pi, pj, x, pca_n, flat, np.cos(np.radians(config.seed_angle_deg)),
                               config.seed_distance_m)
@@ -128,7 +129,7 @@ def detect_fragment_planes(points: np.ndarray, normals: np.ndarray, weights: np.
             fit = refit(labels)
         plane_ok = fit.weight > 0
         labels = grow(labels, nbr_idx, nbr_ok, x, pca_n, in_n, flat, fit, plane_ok, dist_thr, cos_normal,
-                      own_bonus_m=0.1 * config.huber_scale_m, steps=config.grow_steps)
+                      own_bonus_m=0.1 * config.huber_scale_m, steps=config.grow_steps, table=table)
         labels = split_disconnected(labels, pi, pj, min_seed)
         free = labels < 0
         fresh = components(m, pi, pj, seed_edges, flat & free, min_seed)

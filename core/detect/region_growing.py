@@ -146,11 +146,13 @@ def _propagate(labels, table, points, pca_normals, input_normals, flat, fit: Lab
 
 def grow(labels: np.ndarray, nbr_idx: np.ndarray, nbr_ok: np.ndarray, points: np.ndarray,
          pca_normals: np.ndarray, input_normals: np.ndarray, flat: np.ndarray, fit: LabelPlanes,
-         plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float, steps: int) -> np.ndarray:
+         plane_ok: np.ndarray, distance_m: float, cos_normal: float, own_bonus_m: float, steps: int,
+         table: np.ndarray | None = None) -> np.ndarray:
     """``steps`` propagation steps against fixed planes. A point's step depends only on its own and its
     neighbours' labels, so after the first step only the points where one of those changed are
-    re-evaluated (the same result as evaluating all), and a step that changes nothing ends the growth."""
-    table = neighbour_table(nbr_idx, nbr_ok)
+    re-evaluated (the same result as evaluating all), and a step that changes nothing ends the growth.
+    ``table``: neighbour_table(nbr_idx, nbr_ok), when the caller already has it."""
+    table = neighbour_table(nbr_idx, nbr_ok) if table is None else table
     rows = None
     for _ in range(max(1, steps)):
         new = _propagate(labels, table, points, pca_normals, input_normals, flat, fit, plane_ok,
@@ -172,12 +174,13 @@ def absorb(labels: np.ndarray, accepted: np.ndarray, nbr_idx: np.ndarray, nbr_ok
     Only free points change; the planes are not refitted (the rough points do not move them)."""
     labels = labels.copy()
     free = free.copy()
+    table = neighbour_table(nbr_idx, nbr_ok)
     for _ in range(max(0, max_steps)):
         rows = np.flatnonzero(free)
         if len(rows) == 0:
             break
-        nb = np.where(nbr_ok[rows], labels[np.where(nbr_ok[rows], nbr_idx[rows], 0)], -1)
-        nb = np.where((nb >= 0) & accepted[np.maximum(nb, 0)], nb, -1)
+        nb = np.take(_extended(labels, -1), np.take(table, rows, axis=0))
+        nb = np.where((nb >= 0) & np.take(accepted, np.maximum(nb, 0)), nb, -1)
         has = (nb >= 0).any(1)
         rows, nb = rows[has], nb[has]
         if len(rows) == 0:
