@@ -151,3 +151,34 @@ def test_dense_box_allocation_equals_the_sparse_keys(monkeypatch, band):
         assert np.array_equal(dense.coords, sparse.coords)
         assert np.array_equal(dense.tsdf, sparse.tsdf) and np.array_equal(dense.weight, sparse.weight)
         assert dense.stats["allocated_voxels"] == sparse.stats["allocated_voxels"]
+
+
+def test_depth_sampling_bilinear_or_nearest_up_to_the_image_border():
+    """Bilinear where the four pixels are valid and close, else the nearest pixel (which is one of the
+    four, also at the border), against a per-sample reference."""
+    from planarrecon_blender.core.geometry.tsdf import _sample_depth_at
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 1.05, (2, 7, 9)).astype(np.float32)
+    depth[0, 3, 4] = 0.0                                                    # a hole
+    depth[1, :, 5:] += 1.0                                                  # a depth edge
+    n = 4000
+    view = rng.integers(0, 2, n)
+    u = rng.uniform(-0.4999, 9 - 0.5001, n).astype(np.float32)
+    v = rng.uniform(-0.4999, 7 - 0.5001, n).astype(np.float32)
+    u[:8] = [-0.49, 8.49, 0.5, 7.5, 3.5, -0.01, 8.0, 4.5]                   # borders and exact halves
+    got = _sample_depth_at(torch.from_numpy(depth), torch.from_numpy(view), torch.from_numpy(u),
+                           torch.from_numpy(v), discontinuity_m=0.12).numpy()
+    for k in range(n):
+        d = depth[view[k]]
+        x0, y0 = int(np.floor(u[k])), int(np.floor(v[k]))
+        near = d[min(max(int(np.round(v[k])), 0), 6), min(max(int(np.round(u[k])), 0), 8)]
+        if 0 <= x0 and 0 <= y0 and x0 + 1 <= 8 and y0 + 1 <= 6:
+            q = d[y0:y0 + 2, x0:x0 + 2]
+            if q.min() > 0 and q.max() - q.min() < 0.12:
+                fu, fv = u[k] - x0, v[k] - y0
+                bi = (q[0, 0] * (1 - fu) * (1 - fv) + q[0, 1] * fu * (1 - fv) + q[1, 0] * (1 - fu) * fv
+                      + q[1, 1] * fu * fv)
+                assert abs(got[k] - bi) < 1e-5
+                continue
+        assert got[k] == near

@@ -235,9 +235,6 @@ def _sample_depth_at(depth: torch.Tensor, view: torch.Tensor, u: torch.Tensor, v
     def at(row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
         return flat[base + row * w + col]
 
-    un = torch.clamp(torch.round(u), 0, w - 1).to(torch.int64)
-    vn = torch.clamp(torch.round(v), 0, h - 1).to(torch.int64)
-    d_near = at(vn, un)
     u0f, v0f = torch.floor(u), torch.floor(v)
     fu, fv = u - u0f, v - v0f
     u0 = torch.clamp(u0f, 0, w - 1).to(torch.int64)
@@ -245,6 +242,10 @@ def _sample_depth_at(depth: torch.Tensor, view: torch.Tensor, u: torch.Tensor, v
     u1 = torch.clamp(u0 + 1, max=w - 1)
     v1 = torch.clamp(v0 + 1, max=h - 1)
     d00, d01, d10, d11 = at(v0, u0), at(v0, u1), at(v1, u0), at(v1, u1)
+    # the nearest pixel is one of the four corners (inside the image, rounding never leaves them)
+    left = torch.clamp(torch.round(u), 0, w - 1).to(torch.int64) == u0
+    top = torch.clamp(torch.round(v), 0, h - 1).to(torch.int64) == v0
+    d_near = torch.where(left, torch.where(top, d00, d10), torch.where(top, d01, d11))
     lo = torch.minimum(torch.minimum(d00, d01), torch.minimum(d10, d11))
     hi = torch.maximum(torch.maximum(d00, d01), torch.maximum(d10, d11))
     ok = ((u0f >= 0) & (v0f >= 0) & (u0f + 1 <= w - 1) & (v0f + 1 <= h - 1)
