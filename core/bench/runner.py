@@ -131,6 +131,12 @@ def peer_rows(scene: Path, out_root: Path, ours: Row) -> list[Row]:
         meshes, _ = build_meshes(planes)
         write_planes_mesh_ply(out / "planes_mesh.ply", meshes)
         ms = {"detect+track": 1000.0 * seconds / max(1, ours.n_keyframes)}
+        if name == "o3d-planar-patches" and "fragment" in surf.files:
+            # the same detector run the way ours runs: once per fragment, on that fragment's points only
+            # (no tracking; a time reference, the quality columns are those of the run on the union)
+            frag = surf["fragment"]
+            per_fragment_s = sum(fn(points[frag == f], normals[frag == f])[1] for f in np.unique(frag))
+            ms["detect per fragment"] = 1000.0 * per_fragment_s / max(1, ours.n_keyframes)
         rows.append(Row(name, scene.name, summarise_metrics(evaluate(out, scene)), ms, None, len(planes),
                         ours.n_keyframes, note=f"on {len(points)} fused surface points of '{ours.method}'"))
     return rows
