@@ -42,7 +42,7 @@ class LabelGroups:
 
     rows (M,): indices of the points with label >= 0, sorted by label (stable); labels (M,) their
     labels; starts (L + 1,) where each label's rows begin; anchors (L, 3) one point of each label
-    (metres), about which the moments are taken (precision); terms (M, 10 or 13): 1, q, the six
+    (metres), about which the moments are taken (precision); terms (10 or 13, M): 1, q, the six
     products q_a q_b of q = point - anchor, and the orientation vectors when given.
     """
 
@@ -114,7 +114,7 @@ def fit_label_planes(points: np.ndarray, labels: np.ndarray, weights: np.ndarray
     to agree with the weighted mean of those vectors over its label.
     """
     g = LabelGroups.of(points, labels, n_labels, orient_by)
-    return g.fit(np.take(weights, g.rows).astype(np.float64))
+    return g.fit(np.maximum(np.take(weights, g.rows).astype(np.float64), 0.0))
 
 
 def robust_weights(residual_m: np.ndarray, huber_scale_m: float, trim_m: float) -> np.ndarray:
@@ -133,7 +133,7 @@ def fit_label_planes_robust(points: np.ndarray, labels: np.ndarray, weights: np.
     A label whose trimmed weight vanishes keeps its previous fit.
     """
     g = LabelGroups.of(points, labels, n_labels, orient_by)
-    w0 = np.take(weights, g.rows).astype(np.float64)
+    w0 = np.maximum(np.take(weights, g.rows).astype(np.float64), 0.0)
     fit = g.fit(w0)
     p, lab = np.take(points, g.rows, axis=0), g.labels
     for _ in range(iterations):
