@@ -221,7 +221,9 @@ class MeshConfig:
     max_holes: int = 8
     #: fill the parts of a plane hidden behind other planes (the floor under a bed, the wall behind
     #: a wardrobe): within the support's convex hull, where another plane lies up to this far in
-    #: front of it and none behind it (an opening the cameras saw through), metres; 0 = off
+    #: front of it and none behind it (an opening the cameras saw through), or where furniture up to
+    #: this far in front shadows it from most keyframe cameras (the wall under a desk; a wall is then
+    #: also closed down to the floor and up to the ceiling), metres; 0 = off
     fill_hidden_m: float = 1.5
     #: disconnected parts of a plane's support (a floor on both sides of a bed) are meshed when at
     #: least this large, square metres; the largest part always is

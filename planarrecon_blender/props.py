@@ -69,7 +69,7 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
     fill_hidden: BoolProperty(
         name="Fill Hidden Areas", default=True,
         description="Close the parts of planes hidden behind other planes (the floor under a bed, the wall "
-                    "behind a wardrobe); openings the cameras saw through stay open")
+                    "behind a wardrobe or under a desk); openings the cameras saw through stay open")
     create_cameras: BoolProperty(
         name="Create Cameras", default=True,
         description="On import, add one camera per keyframe with its image as background")

@@ -385,3 +385,75 @@ def test_context_planes_hide_without_being_meshed():
     assert with_context.plane_id == 1
     assert alone.area == pytest.approx(4.0 * 3.0 - 2.0 * 1.5, rel=0.04)
     assert with_context.area == pytest.approx(4.0 * 3.0, rel=0.03)
+
+
+def _quad(pid, origin, u, v, size_u, size_v) -> Quad:
+    return Quad(pid, np.array(origin, float), np.array(u, float), np.array(v, float), size_u, size_v,
+                np.zeros((8, 8, 3), np.uint8))
+
+
+def _plane(q: Quad, label: str = "other", holes=()) -> Plane:
+    pts = quad_points(q, holes=list(holes))
+    return Plane(q.plane_id, q.normal, q.offset, pts, float(len(pts)), label=label)
+
+
+def _desk(x0: float, x1: float, first_id: int = 10) -> list[Plane]:
+    """A desk against the wall y = 3: top 0.75 m high and 0.6 m deep from x0 to x1, side panels at both ends."""
+    top = _quad(first_id, [x0, 2.4, 0.75], [1, 0, 0], [0, 1, 0], x1 - x0, 0.6)
+    left = _quad(first_id + 1, [x0, 2.4, 0.0], [0, 1, 0], [0, 0, 1], 0.6, 0.75)
+    right = _quad(first_id + 2, [x1, 3.0, 0.0], [0, -1, 0], [0, 0, 1], 0.6, 0.75)
+    return [_plane(top, "horizontal"), _plane(left), _plane(right)]
+
+
+#: keyframe cameras 1.1-1.3 m in front of the wall y = 3, 1.5-1.7 m high: none sees under the desk
+_DESK_CAMERAS = np.array([[x, y, z] for x in (0.5, 1.5, 2.5, 3.5) for y, z in ((1.7, 1.5), (1.8, 1.7), (1.9, 1.6))])
+
+
+def _mesh_of(planes, plane_id, cameras=None, config=None):
+    (m,) = [m for m in build_plane_meshes(planes, config or MeshConfig(), cameras) if m.plane_id == plane_id]
+    return m
+
+
+def test_wall_under_a_desk_is_filled_from_the_cameras_shadows():
+    """The wall behind a desk, hidden by the desk's top and sides (their projection straight onto
+    the wall is only lines): the part that most cameras' lines of sight reach only through the desk
+    is filled, within the wall's outline and, for a wall, down to the floor."""
+    floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.0, 3.0), "floor", [(0.0, 4.0, 2.4, 3.1)])
+    wall_q = _quad(2, [0, 3, 0], [1, 0, 0], [0, 0, 1], 4.0, 2.5)
+    assert np.allclose(wall_q.normal, [0, -1, 0])
+    wall = _plane(wall_q, "wall", [(1.0, 3.0, -1, 0.75)])               # nothing seen under the desk
+    planes = [floor, wall] + _desk(1.0, 3.0)
+    filled = _mesh_of(planes, 2, _DESK_CAMERAS)
+    assert filled.area == pytest.approx(4.0 * 2.5, rel=0.03) and not filled.more_outlines
+    assert _mesh_of(planes, 2).area == pytest.approx(4.0 * 2.5 - 2.0 * 0.75, rel=0.03)   # no cameras: no shadows
+    off = _mesh_of(planes, 2, _DESK_CAMERAS, MeshConfig(fill_hidden_m=0.0))
+    assert off.area == pytest.approx(4.0 * 2.5 - 2.0 * 0.75, rel=0.03)
+    # a desk along the whole wall: the wall is seen above it only, and still reaches the floor
+    wide = [floor, _plane(wall_q, "wall", [(-1, 5, -1, 0.75)])] + _desk(0.0, 4.0)
+    full = _mesh_of(wide, 2, _DESK_CAMERAS)
+    assert full.area == pytest.approx(4.0 * 2.5, rel=0.03) and len(full.outline[0]) == 4 and not full.more_outlines
+    assert full.vertices[:, 2].min() == pytest.approx(0.0, abs=0.03)
+    # not a wall (a cabinet's front, say): filled under the desk within its outline, never beyond it
+    not_wall = [floor, _plane(wall_q, "other", [(-1, 5, -1, 0.75)])] + _desk(0.0, 4.0)
+    assert _mesh_of(not_wall, 2, _DESK_CAMERAS).area == pytest.approx(4.0 * 1.75, rel=0.03)
+
+
+def test_openings_and_the_room_outside_its_walls_are_not_filled():
+    """A doorway with nothing in front of it stays open, also with cameras and a floor; the floor of
+    an L-shaped room does not grow into the corner outside it, which its walls hide from every
+    camera (walls, floors and ceilings cast no shadows; furniture standing there would)."""
+    floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.0, 3.0), "floor")
+    wall = _plane(_quad(2, [0, 3, 0], [1, 0, 0], [0, 0, 1], 4.0, 2.5), "wall", [(1.5, 2.5, -1, 2.0)])
+    door = _mesh_of([floor, wall], 2, _DESK_CAMERAS)
+    assert door.area == pytest.approx(4.0 * 2.5 - 1.0 * 2.0, rel=0.03)
+    # L-shaped room: the corner x > 2.5, y > 1.5 is outside, behind two walls
+    l_floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.0, 3.0), "floor", [(2.5, 4.1, 1.5, 3.1)])
+    wall_x = _quad(3, [2.5, 3.0, 0.0], [0, -1, 0], [0, 0, 1], 1.5, 2.5)    # x = 2.5, facing -x
+    wall_y = _quad(4, [2.5, 1.5, 0.0], [1, 0, 0], [0, 0, 1], 1.5, 2.5)     # y = 1.5, facing -y
+    cameras = np.array([[x, y, 1.5] for x in (0.5, 1.2, 2.0) for y in (0.5, 1.5, 2.5)] +
+                       [[x, 0.6, 1.5] for x in (2.8, 3.4)])
+    walls = [_plane(wall_x, "wall"), _plane(wall_y, "wall")]
+    assert _mesh_of([l_floor] + walls, 1, cameras).area == pytest.approx(12.0 - 1.5 * 1.5, rel=0.03)
+    # the same surfaces as furniture (a tall cabinet's sides) do hide the floor
+    cabinet = [_plane(wall_x), _plane(wall_y)]
+    assert _mesh_of([l_floor] + cabinet, 1, cameras).area > 12.0 - 1.5 * 1.5 + 1.0

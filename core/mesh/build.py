@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -10,9 +11,9 @@ import numpy as np
 from ..config import MeshConfig
 from ..planes import Plane, PlaneMesh
 from .basis import plane_basis
-from .outline import RasterOutline, support_outline
+from .outline import HiddenCues, RasterOutline, support_outline
 from .polygon import offset_ring, oriented, polygon_is_valid, signed_area
-from .simplify import simplify_ring
+from .simplify import douglas_peucker_closed, simplify_ring
 from .snap import PlanePolygon, snap_polygons
 from .triangulate import triangulate_polygon
 from .uv import texture_layout
@@ -22,6 +23,10 @@ log = logging.getLogger(__name__)
 #: the simplification tolerance grows by this factor until the vertex cap is met
 _TOLERANCE_GROWTH = 1.4
 _MAX_TOLERANCE_STEPS = 10
+#: a ring whose Douglas-Peucker simplification at a tolerance keeps more than this many times the
+#: vertex cap is not regularised at that tolerance (the costly step, which merges edges but never
+#: brings that many down to the cap); the tolerance grows at once
+_DP_SKIP_FACTOR = 6
 #: on vertical planes (walls), whose u axis is horizontal, a dominant edge direction within this
 #: many degrees of horizontal is taken to be exactly horizontal (floor and ceiling lines)
 _WALL_AXIS_PRIOR_DEG = 3.0
@@ -30,6 +35,18 @@ _VERTICAL_NZ = 0.1
 #: points nearer a plane than this (metres) are neither in front of it nor behind it (its own
 #: neighbourhood: touching planes, noise)
 _FILL_MIN_GAP_M = 0.08
+#: planes that bound the room hide what lies beyond them, which is no part of the planes they meet
+#: (the floor outside an L-shaped room's inner corner), so only the other planes (furniture) cast
+#: shadows for the filling of hidden parts
+_ROOM_BOUNDARY_LABELS = ("floor", "ceiling", "wall")
+#: a room wall in front of a wall-labelled plane within this angle of parallel to it stops that
+#: plane's filling down to the floor (the plane is recessed behind it: a window's back), degrees
+_RECESS_MAX_ANGLE_DEG = 30.0
+#: at most this many keyframe cameras cast shadows onto a plane (spread evenly over the keyframes)
+_MAX_SHADOW_CAMERAS = 24
+#: an occluder point's shadow is used when it is at most this much larger than the point (points
+#: near the camera cast large, coarse shadows)
+_MAX_SHADOW_STRETCH = 2.5
 
 
 def _bounding_rectangle(ring: np.ndarray) -> np.ndarray:
@@ -43,6 +60,10 @@ def lowpoly_ring(contour: np.ndarray, config: MeshConfig, ccw: bool, axis_prior_
     tol = config.lowpoly_tolerance_m
     ring = None
     for _ in range(_MAX_TOLERANCE_STEPS):
+        if len(douglas_peucker_closed(contour, tol)) > _DP_SKIP_FACTOR * config.max_polygon_vertices:
+            ring = None
+            tol *= _TOLERANCE_GROWTH
+            continue
         ring = simplify_ring(contour, tol, config.regularise_angle_deg, axis_prior_deg=axis_prior_deg)
         if ring is not None and len(ring) <= config.max_polygon_vertices:
             break
@@ -64,6 +85,8 @@ def lowpoly_polygon(outline: RasterOutline, config: MeshConfig,
             break
         if abs(signed_area(contour)) < config.min_hole_area_m2:
             continue
+        if len(douglas_peucker_closed(contour, config.lowpoly_tolerance_m)) > _DP_SKIP_FACTOR * config.max_polygon_vertices:
+            continue  # it would not come down to the vertex cap (see lowpoly_ring)
         hole = simplify_ring(contour, config.lowpoly_tolerance_m, config.regularise_angle_deg,
                              axis_prior_deg=axis_prior_deg)
         if hole is None or len(hole) > config.max_polygon_vertices:
@@ -121,23 +144,112 @@ def _all_support_points(planes: list[Plane]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(chunks), owner
 
 
-def _in_front_and_behind(plane: Plane, basis, points: np.ndarray, owner: np.ndarray, reach_m: float,
-                         camera_centres_m: np.ndarray | None = None):
-    """Other planes' support points up to ``reach_m`` in front of ``plane`` and behind it, in the
-    plane's 2-D coordinates; (None, None) when off. The front is the side most of the cameras
-    (``camera_centres_m``, (K, 3) world metres) are on; without cameras, the normal's side (the
-    fused surface's normals point into free space, towards the cameras)."""
-    if reach_m <= 0 or len(points) == 0:
-        return None, None
+def _front_side(plane: Plane, camera_centres_m: np.ndarray | None) -> tuple[np.ndarray, float]:
+    """(unit normal, offset) of ``plane`` turned so that most of the cameras ((K, 3) world metres) are
+    on its positive side; without cameras, the normal's side (the fused surface's normals point into
+    free space, towards the cameras)."""
     scale = np.linalg.norm(plane.normal)
     n, d = np.asarray(plane.normal, float) / scale, float(plane.offset) / scale
     if camera_centres_m is not None and len(camera_centres_m) and np.median(camera_centres_m @ n + d) < 0:
         n, d = -n, -d
+    return n, d
+
+
+def _camera_shadows(n: np.ndarray, d: float, basis, occluders_m: np.ndarray,
+                    camera_centres_m: np.ndarray) -> list[np.ndarray] | None:
+    """Per camera in front of the plane ``n . x + d = 0`` (``n`` towards the cameras), the shadow
+    that the ``occluders_m`` points (M, 3) in front of the plane cast onto it: their central
+    projections from the camera centre, (K, 2) plane metres (empty where nothing stands between that
+    camera and the plane). At most ``_MAX_SHADOW_CAMERAS`` cameras, spread over the keyframes. None
+    when no camera is in front of the plane."""
+    cams = np.asarray(camera_centres_m, float).reshape(-1, 3)
+    cam_signed = cams @ n + d
+    front = cam_signed > _FILL_MIN_GAP_M
+    cams, cam_signed = cams[front], cam_signed[front]
+    if not len(cams):
+        return None
+    if len(cams) > _MAX_SHADOW_CAMERAS:
+        pick = np.round(np.linspace(0, len(cams) - 1, _MAX_SHADOW_CAMERAS)).astype(np.int64)
+        cams, cam_signed = cams[pick], cam_signed[pick]
+    x_signed = occluders_m @ n + d
+    shadows = []
+    for c, c_signed in zip(cams, cam_signed):
+        # the ray c -> x meets the plane at c + t (x - c), t = c_signed / (c_signed - x_signed) >= 1
+        ok = x_signed <= c_signed * (1.0 - 1.0 / _MAX_SHADOW_STRETCH)
+        t = c_signed / (c_signed - x_signed[ok])
+        shadows.append(basis.to_2d(c + t[:, None] * (occluders_m[ok] - c)))
+    return shadows
+
+
+def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray, owner: np.ndarray,
+                 room: "_RoomFacts", reach_m: float, camera_centres_m: np.ndarray | None) -> HiddenCues | None:
+    """The ``HiddenCues`` of ``plane`` from the other planes' support ``points`` (N, 3) world metres
+    (``owner``: their plane ids) up to ``reach_m`` in front of it and behind it, and from the
+    cameras ((K, 3) world metres, which also tell the plane's front side); None when off."""
+    if reach_m <= 0 or len(points) == 0:
+        return None
+    n, d = _front_side(plane, camera_centres_m)
     signed = points @ n + d
     other = owner != int(plane.id)
     front = other & (signed > _FILL_MIN_GAP_M) & (signed <= reach_m)
     behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
-    return basis.to_2d(points[front]), basis.to_2d(points[behind])
+    cues = HiddenCues(in_front=basis.to_2d(points[front]), behind=basis.to_2d(points[behind]))
+    furniture = front & ~np.isin(owner, room.boundary_ids)
+    if camera_centres_m is not None and len(camera_centres_m) and furniture.any():
+        cues.shadows = _camera_shadows(n, d, basis, points[furniture], camera_centres_m)
+    if plane.label == "wall" and cues.shadows is not None:
+        cues.v_range_m = _wall_fill_range(basis, support_2d, room.floor_z, room.ceiling_z)
+        parallel_walls = [i for i, m in room.boundary_normals.items()
+                          if abs(float(m @ n)) >= np.cos(np.radians(_RECESS_MAX_ANGLE_DEG))]
+        recessed = front & np.isin(owner, parallel_walls)
+        cues.recessed = basis.to_2d(points[recessed])
+    return cues
+
+
+@dataclass
+class _RoomFacts:
+    """What the hidden-part filling needs to know about the room: the ids of the planes that bound
+    it (floor, ceiling, walls) with their unit normals, and the heights of its floor and ceiling
+    (world z, metres; None where there is none)."""
+
+    boundary_ids: list[int]
+    boundary_normals: dict[int, np.ndarray]
+    floor_z: float | None
+    ceiling_z: float | None
+
+    @classmethod
+    def of(cls, planes: list[Plane]) -> "_RoomFacts":
+        bounding = [p for p in planes if p.label in _ROOM_BOUNDARY_LABELS]
+        normals = {int(p.id): np.asarray(p.normal, float) / np.linalg.norm(p.normal) for p in bounding}
+        floor_z, ceiling_z = _room_heights(planes)
+        return cls(list(normals), normals, floor_z, ceiling_z)
+
+
+def _room_heights(planes: list[Plane]) -> tuple[float | None, float | None]:
+    """World z (metres) of the lowest floor and the highest ceiling among ``planes`` (by label;
+    None where there is none)."""
+    def height(p: Plane) -> float:
+        n = np.asarray(p.normal, float)
+        return -float(p.offset) / float(n[2])
+
+    floors = [height(p) for p in planes if p.label == "floor" and abs(p.normal[2]) > 0.5]
+    ceilings = [height(p) for p in planes if p.label == "ceiling" and abs(p.normal[2]) > 0.5]
+    return (min(floors) if floors else None), (max(ceilings) if ceilings else None)
+
+
+def _wall_fill_range(basis, points_2d: np.ndarray, floor_z: float | None,
+                     ceiling_z: float | None) -> tuple[float, float] | None:
+    """(v_low, v_high) plane metres of a wall's floor and ceiling lines (its v axis points up; the
+    support's own bottom or top where the room has no floor or ceiling); None with neither."""
+    if (floor_z is None and ceiling_z is None) or basis.v_axis[2] < 0.9:
+        return None
+
+    def v_at(z: float) -> float:
+        return (z - basis.origin[2]) / basis.v_axis[2]
+
+    low = v_at(floor_z) if floor_z is not None else float(points_2d[:, 1].min())
+    high = v_at(ceiling_z) if ceiling_z is not None else float(points_2d[:, 1].max())
+    return low, high
 
 
 def build_plane_meshes(planes: list[Plane], config: MeshConfig,
@@ -153,15 +265,16 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
     meshed_ids = {int(p.id) for p in planes}
     others = [p for p in (context or []) if int(p.id) not in meshed_ids]
     all_points, owner = _all_support_points(list(planes) + others)
+    room = _RoomFacts.of(list(planes) + others)
     for plane in planes:
         pts = np.asarray(plane.points, float).reshape(-1, 3)
         if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
             continue
         basis = plane_basis(plane.normal, plane.offset)
-        hidden, seen_through = _in_front_and_behind(plane, basis, all_points, owner, config.fill_hidden_m,
-                                                    camera_centres_m)
-        outline = support_outline(basis.to_2d(pts), config.support_spacing_m, config.close_gaps_m,
-                                  config.min_hole_area_m2, config.min_part_area_m2, hidden, seen_through)
+        pts_2d = basis.to_2d(pts)
+        hidden = _hidden_cues(plane, basis, pts_2d, all_points, owner, room, config.fill_hidden_m, camera_centres_m)
+        outline = support_outline(pts_2d, config.support_spacing_m, config.close_gaps_m,
+                                  config.min_hole_area_m2, config.min_part_area_m2, hidden)
         if outline is None:
             log.debug("plane %d: too few support points for an outline", plane.id)
             continue
@@ -170,7 +283,7 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
             outer, holes = lowpoly_polygon(part, config, prior)
             polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
     if config.snap_distance_m > 0:
-        polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg)
+        polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg, config.max_polygon_vertices)
     parts_of: dict[int, list[PlanePolygon]] = {}
     for poly in polys:
         parts_of.setdefault(poly.plane_id, []).append(poly)

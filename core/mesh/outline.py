@@ -22,6 +22,11 @@ from .polygon import oriented
 _CELLS_PER_SPACING = 3
 #: the raster never gets larger than this many cells on a side (the cell grows instead)
 _MAX_RASTER_PX = 4096
+#: a cell is hidden when it lies in the shadow of at least this share of the cameras
+_SHADOW_SHARE = 0.5
+#: gaps between one camera's shadow points up to this many footprints wide are closed (a shadow is
+#: larger than the points that cast it)
+_SHADOW_CLOSE_FOOTPRINTS = 2.5
 
 
 @dataclass
@@ -64,18 +69,46 @@ def _contour_to_metres(contour: np.ndarray, origin_m: np.ndarray, cell_m: float)
     return origin_m + (c + 0.5) * cell_m
 
 
+@dataclass
+class HiddenCues:
+    """What tells which parts of a plane the cameras could not see, in plane metres (u, v).
+
+    in_front: (N, 2) other surfaces' points in front of the plane, projected straight onto it; where
+        they cover the plane within its support's convex hull, it was hidden (the floor under a bed,
+        the wall behind a wardrobe).
+    behind: (M, 2) points behind the plane, projected onto it: an opening the cameras saw through,
+        never filled.
+    shadows: one (K_i, 2) array per camera: where furniture in front of the plane shadows it from
+        that camera (the central projection from the camera centre; empty when nothing does). A
+        region in the shadow of at least ``_SHADOW_SHARE`` of the cameras is hidden (the wall under
+        a desk, which the desk's top and sides cover only as lines when projected straight).
+    v_range_m: (v_low, v_high), for a wall: the heights of the floor and the ceiling on its v axis.
+        Shadowed cells are then filled also below and above the support of each of its columns, down
+        to v_low and up to v_high, so a wall hidden behind furniture reaches the floor...
+    recessed: (R, 2) ... except where a room wall's points lie in front of the plane (projected
+        straight): there the plane is recessed behind that wall (a window's back) and stops.
+    """
+
+    in_front: np.ndarray | None = None
+    behind: np.ndarray | None = None
+    shadows: list[np.ndarray] | None = None
+    v_range_m: tuple[float, float] | None = None
+    recessed: np.ndarray | None = None
+
+    def any_cover(self) -> bool:
+        return (self.in_front is not None and len(self.in_front) > 0) or \
+            (self.shadows is not None and any(len(s) for s in self.shadows))
+
+
 def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
                     min_hole_area_m2: float = 0.02, min_part_area_m2: float | None = None,
-                    hidden_2d: np.ndarray | None = None, seen_through_2d: np.ndarray | None = None
-                    ) -> RasterOutline | None:
+                    hidden: HiddenCues | None = None) -> RasterOutline | None:
     """Outline of points (N, 2) plane metres. ``spacing_m``: support spacing (estimated when None);
     ``close_m``: gaps up to about this wide are bridged; holes under ``min_hole_area_m2`` are filled;
     parts other than the largest are kept (in ``parts``) when at least ``min_part_area_m2`` large
-    (None: only the largest part). ``hidden_2d``: other surfaces' points in front of the plane,
-    projected onto it (plane metres): within the convex hull of the support, a region they cover
-    is a part of the plane the cameras could not see (the floor under a bed, the wall behind a
-    wardrobe) and is filled, except where ``seen_through_2d`` (points behind the plane: an opening
-    the cameras saw through) lies. None when there are fewer than 3 points."""
+    (None: only the largest part). ``hidden``: the cues that tell which parts of the plane were
+    hidden from the cameras; those are filled (see ``HiddenCues``). None when there are fewer than
+    3 points."""
     p = np.asarray(points_2d, float).reshape(-1, 2)
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < 3:
@@ -85,6 +118,8 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
     close_px = max(1, int(round(close_m / cell)))
     pad = close_px + 4
     lo, hi = p.min(axis=0), p.max(axis=0)
+    if hidden is not None and hidden.v_range_m is not None:
+        lo[1], hi[1] = min(lo[1], float(hidden.v_range_m[0])), max(hi[1], float(hidden.v_range_m[1]))
     extent_px = (hi - lo) / cell + 2 * pad
     if extent_px.max() > _MAX_RASTER_PX:
         cell *= extent_px.max() / _MAX_RASTER_PX
@@ -92,17 +127,18 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
         pad = close_px + 4
     origin = lo - (pad + 0.5) * cell  # the lowest point sits on a cell centre
     idx = np.floor((p - origin) / cell).astype(np.int64)
-    w, h = int(idx[:, 0].max()) + pad + 1, int(idx[:, 1].max()) + pad + 1
+    top = np.floor((hi - origin) / cell).astype(np.int64)
+    w, h = int(top[0]) + pad + 1, int(top[1]) + pad + 1
     mask = np.zeros((h, w), np.uint8)
     mask[idx[:, 1], idx[:, 0]] = 1
     foot = max(1, int(round(spacing / cell)))
     foot += 1 - foot % 2
     mask = cv2.dilate(mask, np.ones((foot, foot), np.uint8))
+    k = close_px + 1 - close_px % 2
     if close_px > 1:
-        k = close_px + 1 - close_px % 2
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    if hidden_2d is not None and len(hidden_2d):
-        mask = _fill_hidden(mask, origin, cell, foot, hidden_2d, seen_through_2d)
+    if hidden is not None and hidden.any_cover():
+        mask = _fill_hidden(mask, origin, cell, foot, hidden, k if close_px > 1 else 1)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n < 2:
         return None
@@ -131,19 +167,70 @@ def _footprint_raster(points_2d: np.ndarray, shape: tuple[int, int], origin: np.
     return cv2.dilate(out, np.ones((foot, foot), np.uint8)) if foot > 1 else out
 
 
-def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, hidden_2d: np.ndarray,
-                 seen_through_2d: np.ndarray | None) -> np.ndarray:
-    """``mask`` plus the cells inside its convex hull that ``hidden_2d`` covers and ``seen_through_2d`` does not."""
+def _shadow_raster(shadows_2d: list[np.ndarray], shape: tuple[int, int], origin: np.ndarray, cell: float,
+                   foot: int) -> np.ndarray:
+    """uint8 raster of the cells in the shadow of at least ``_SHADOW_SHARE`` of the cameras (one
+    (M, 2) array of shadow points per camera, an empty one for a camera nothing shadows)."""
+    k = int(round(foot * _SHADOW_CLOSE_FOOTPRINTS))
+    k += 1 - k % 2
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    count = np.zeros(shape, np.uint16)
+    for points in shadows_2d:
+        if len(points):
+            count += cv2.morphologyEx(_footprint_raster(points, shape, origin, cell, foot), cv2.MORPH_CLOSE, kernel)
+    need = max(1, int(np.ceil(_SHADOW_SHARE * len(shadows_2d))))
+    return (count >= need).astype(np.uint8)
+
+
+def _columns_beyond(mask: np.ndarray, row_low: int, row_high: int) -> np.ndarray:
+    """uint8 raster of the cells below the lowest set cell of each column of ``mask`` down to row
+    ``row_low``, and above its highest up to ``row_high`` (columns with no set cell: none)."""
+    rows = np.arange(mask.shape[0])[:, None]
+    has = mask.any(axis=0)
+    lowest = np.argmax(mask, axis=0)
+    highest = mask.shape[0] - 1 - np.argmax(mask[::-1], axis=0)
+    return (has & (((rows >= row_low) & (rows < lowest)) | ((rows > highest) & (rows <= row_high)))).astype(np.uint8)
+
+
+def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, cues: HiddenCues,
+                 close_k: int = 1) -> np.ndarray:
+    """``mask`` plus its hidden cells (``HiddenCues``): inside the convex hull of ``mask`` the cells
+    that ``cues.in_front`` covers or most cameras' shadows cover; in the columns below and above
+    (``cues.v_range_m``) the shadowed cells that no room wall is in front of; never near
+    ``cues.behind``. The shadowed cells are closed with an elliptic ``close_k`` x ``close_k`` kernel
+    (cells) like the support; filled cells are kept only where they join the support."""
     ys, xs = np.nonzero(mask)
     if len(xs) < 3:
         return mask
     hull_mask = np.zeros_like(mask)
     hull = cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))
     cv2.fillConvexPoly(hull_mask, hull, 1)
-    fill = hull_mask & _footprint_raster(hidden_2d, mask.shape, origin, cell, foot)
-    if seen_through_2d is not None and len(seen_through_2d):
-        fill &= 1 - _footprint_raster(seen_through_2d, mask.shape, origin, cell, 3 * foot)
-    return mask | fill
+    not_seen_through = np.ones_like(mask)
+    if cues.behind is not None and len(cues.behind):
+        not_seen_through = 1 - _footprint_raster(cues.behind, mask.shape, origin, cell, 3 * foot)
+    union = mask.copy()
+    if cues.in_front is not None and len(cues.in_front):
+        union |= hull_mask & _footprint_raster(cues.in_front, mask.shape, origin, cell, foot) & not_seen_through
+    if cues.shadows is not None and any(len(s) for s in cues.shadows):
+        shadowed = _shadow_raster(cues.shadows, mask.shape, origin, cell, foot)
+        fill = hull_mask & shadowed
+        if cues.v_range_m is not None:
+            low, high = (int(np.floor((float(v) - origin[1]) / cell)) for v in cues.v_range_m)
+            beyond = _columns_beyond(union, low, high) & shadowed
+            if cues.recessed is not None and len(cues.recessed):
+                beyond &= 1 - _footprint_raster(cues.recessed, mask.shape, origin, cell, 3 * foot)
+            fill |= beyond
+        union |= fill & not_seen_through
+        if close_k > 1:  # a shadow begins a little off its occluder's edge: bridge that gap as in the support
+            union = cv2.morphologyEx(union, cv2.MORPH_CLOSE,
+                                     cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_k, close_k)))
+    # only the filled regions that join the support: a region hidden all round tells nothing about
+    # whether the plane goes there
+    n, labels = cv2.connectedComponents(union, connectivity=8)
+    touching = np.zeros(n, bool)
+    touching[np.unique(labels[mask > 0])] = True
+    touching[0] = False
+    return union & touching[labels].astype(np.uint8)
 
 
 def _part_outline(part: np.ndarray, origin: np.ndarray, cell: float, min_hole_area_m2: float) -> RasterOutline | None:

@@ -65,8 +65,10 @@ def _edge_reaches(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1:
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
-                    min_angle_deg: float = 30.0) -> np.ndarray:
-    """The target's outer ring with its edges snapped to the neighbours' intersection lines."""
+                    min_angle_deg: float = 30.0, max_vertices: int | None = None) -> np.ndarray:
+    """The target's outer ring with its edges snapped to the neighbours' intersection lines. The
+    clipping of what lies beyond a snapped line never takes the ring over ``max_vertices`` (nor
+    over its own count, when that is more)."""
     ring = np.asarray(target.outer, float)
     n = len(ring)
     snap = min(snap_distance_m, _MAX_SNAP_FRACTION * _min_extent(ring))
@@ -131,7 +133,9 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         _, normal, offset, _ = best[k]
         centroid_side = np.sign(out.mean(axis=0) @ normal + offset) or 1.0
         clipped = clip_ring_halfplane(out, normal * centroid_side, offset * centroid_side)
-        if len(clipped) >= 3 and abs(signed_area(out)) - abs(signed_area(clipped)) <= snap * length:
+        cap = max(n, max_vertices) if max_vertices is not None else len(clipped)
+        if 3 <= len(clean_ring(clipped, min_edge_m=1e-4, collinear_sin=1e-4)) <= cap and \
+                abs(signed_area(out)) - abs(signed_area(clipped)) <= snap * length:
             out = clipped
     out = clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4)
     area0 = abs(signed_area(ring))
@@ -142,12 +146,13 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
 
 
 def snap_polygons(polygons: list[PlanePolygon], snap_distance_m: float,
-                  min_angle_deg: float = 30.0) -> list[PlanePolygon]:
+                  min_angle_deg: float = 30.0, max_vertices: int | None = None) -> list[PlanePolygon]:
     """Snap every polygon's outer ring against all others (tested against the unsnapped outlines,
-    so the result does not depend on the order). Holes that no longer fit are dropped."""
+    so the result does not depend on the order; ``max_vertices``: see ``snap_outer_ring``). Holes
+    that no longer fit are dropped."""
     result = []
     for target in polygons:
-        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg)
+        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg, max_vertices)
         holes = [h for h in target.holes if polygon_is_valid(outer, [h])]
         result.append(PlanePolygon(target.plane_id, target.basis, outer, holes))
     return result
