@@ -2,7 +2,8 @@
 
 The support points (about one per voxel) are drawn into an occupancy raster finer than the voxel
 spacing, each point covering its voxel's footprint; a morphological close bridges missing voxels;
-the largest connected part is the main outline and the other parts of at least
+the parts of the plane that other surfaces hid from the cameras are added (``HiddenCues``); the
+largest connected part is the main outline and the other parts of at least
 ``min_part_area_m2`` are kept beside it (a floor seen on both sides of a bed); holes smaller than
 a threshold are filled, and ``cv2.findContours`` with a two-level hierarchy gives each part's
 outer ring and holes.
