@@ -194,7 +194,7 @@ def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray
     front = other & (signed > _FILL_MIN_GAP_M) & (signed <= reach_m)
     behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
     cues = HiddenCues(in_front=basis.to_2d(points[front]), behind=basis.to_2d(points[behind]))
-    furniture = front & ~np.isin(owner, room.boundary_ids)
+    furniture = front & ~np.isin(owner, list(room.boundary_normals))
     if camera_centres_m is not None and len(camera_centres_m) and furniture.any():
         cues.shadows = _camera_shadows(n, d, basis, points[furniture], camera_centres_m)
     if plane.label == "wall" and cues.shadows is not None:
@@ -208,11 +208,10 @@ def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray
 
 @dataclass
 class _RoomFacts:
-    """What the hidden-part filling needs to know about the room: the ids of the planes that bound
-    it (floor, ceiling, walls) with their unit normals, and the heights of its floor and ceiling
-    (world z, metres; None where there is none)."""
+    """What the hidden-part filling needs to know about the room: the unit normals of the planes that
+    bound it (floor, ceiling, walls) by plane id, and the heights of its floor and ceiling (world z,
+    metres; None where there is none)."""
 
-    boundary_ids: list[int]
     boundary_normals: dict[int, np.ndarray]
     floor_z: float | None
     ceiling_z: float | None
@@ -222,7 +221,7 @@ class _RoomFacts:
         bounding = [p for p in planes if p.label in _ROOM_BOUNDARY_LABELS]
         normals = {int(p.id): np.asarray(p.normal, float) / np.linalg.norm(p.normal) for p in bounding}
         floor_z, ceiling_z = _room_heights(planes)
-        return cls(list(normals), normals, floor_z, ceiling_z)
+        return cls(normals, floor_z, ceiling_z)
 
 
 def _room_heights(planes: list[Plane]) -> tuple[float | None, float | None]:
