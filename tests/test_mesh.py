@@ -457,3 +457,23 @@ def test_openings_and_the_room_outside_its_walls_are_not_filled():
     # the same surfaces as furniture (a tall cabinet's sides) do hide the floor
     cabinet = [_plane(wall_x), _plane(wall_y)]
     assert _mesh_of([l_floor] + cabinet, 1, cameras).area > 12.0 - 1.5 * 1.5 + 1.0
+
+
+def test_snapping_clips_beyond_the_line_within_the_vertex_cap():
+    """A floor outline along a wall (x = 4) with a spike 5 cm through it: snapping moves the edges
+    along the wall onto the wall line and clips the spike, which adds a vertex; it does so only
+    while the outline stays within the vertex cap (or within its own count, when that is more)."""
+    from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
+
+    floor_basis = plane_basis(np.array([0.0, 0.0, 1.0]), 0.0)
+    wall_basis = plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
+    ring = np.array([[0, 0], [3.95, 0], [3.95, 1.4], [3.8, 1.6], [4.05, 1.8], [3.8, 2.0], [3.95, 2.2],
+                     [3.95, 3.0], [0, 3.0]], float)
+    wall_ring = wall_basis.to_2d(np.array([[4, 0, 0], [4, 3, 0], [4, 3, 2.5], [4, 0, 2.5]], float))
+    wall_ring = wall_ring if signed_area(wall_ring) > 0 else wall_ring[::-1]
+    floor, wall = PlanePolygon(1, floor_basis, ring), PlanePolygon(2, wall_basis, wall_ring)
+    clipped = snap_outer_ring(floor, [floor, wall], 0.10, 30.0, max_vertices=16)
+    assert len(clipped) == len(ring) + 1 and clipped[:, 0].max() == pytest.approx(4.0, abs=1e-9)
+    capped = snap_outer_ring(floor, [floor, wall], 0.10, 30.0, max_vertices=len(ring))
+    assert len(capped) == len(ring) and capped[:, 0].max() == pytest.approx(4.05, abs=1e-9)
+    assert np.sum(np.isclose(capped[:, 0], 4.0)) >= 4                          # the edges along the wall snapped
