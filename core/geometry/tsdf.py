@@ -254,7 +254,6 @@ def _sample_depth_at(depth: torch.Tensor, view: torch.Tensor, u: torch.Tensor, v
     return torch.where(ok, d_bi, d_near)
 
 
-
 def _integrate_batch(b: _ViewBatch, pts: torch.Tensor, truncation_m: float, min_depth_m: float):
     """Sum of truncated observations and number of observations of voxels ``pts`` (C, 3) float64
     world metres over the views of a batch: (obs_sum (C,) float64, count (C,) float64).
