@@ -176,6 +176,10 @@ class TrackConfig:
     gap_merge_min_voxels: int = 40
     #: ... whose closest support points are at most this far apart, metres
     gap_max_m: float = 3.0
+    #: two pieces of the same room surface (both floor, both ceiling or both wall) whose closest support points
+    #: are at most this far apart merge whatever the gap shows: a door recessed in a wall, or a strip of floor
+    #: no camera saw, is part of one wall or floor, metres (0 = off)
+    gap_room_max_m: float = 0.5
     #: ... looking this far behind the gap for a third plane, metres
     gap_look_behind_m: float = 2.0
     #: ... looking this far in front of the gap for an occluding plane, metres

@@ -290,3 +290,49 @@ def test_coplanar_pieces_merge_across_a_hidden_gap_but_not_across_a_seen_through
     pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up)], 0)
     pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
     assert len(pm) == 2
+
+
+def _wall_patch(x0: float, x1: float, z0: float, z1: float, y: float, rng) -> np.ndarray:
+    """Points (2 cm grid, 3 mm noise) on a wall y = const facing -y, x and z ranges in metres."""
+    xs, zs = np.meshgrid(np.arange(x0, x1, 0.02), np.arange(z0, z1, 0.02))
+    pts = np.stack([xs.ravel(), np.full(xs.size, y), zs.ravel()], 1)
+    return pts + rng.normal(0, 0.003, pts.shape)
+
+
+def test_pieces_of_a_room_surface_merge_across_a_short_gap_whatever_it_shows():
+    rng = np.random.default_rng(11)
+    up = np.array([0.0, 0.0, 1.0])
+    # a floor with a 0.3 m strip no camera saw: one floor
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.5, 0.0, 1.5, 0.0, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.8, 3.0, 0.0, 1.5, 0.0, rng), up)], 1)
+    assert [p.label for p in pm.planes()] == ["floor"]
+    # the same with the rule off: two floors
+    pm = PlaneMap(VOXEL, TrackConfig(gap_room_max_m=0.0))
+    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.5, 0.0, 1.5, 0.0, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.8, 3.0, 0.0, 1.5, 0.0, rng), up)], 1)
+    assert len(pm) == 2
+    # two table tops 0.3 m apart above the floor are not a room surface: they stay two planes
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_horizontal_patch(-1.0, 4.0, -1.0, 0.0, 0.0, rng), up),
+                  fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.75, rng), up)], 0)
+    pm.integrate([fragment_from_points(_horizontal_patch(1.3, 2.3, 0.0, 1.0, 0.75, rng), up)], 1)
+    assert sorted(p.label for p in pm.planes()) == ["floor", "horizontal", "horizontal"]
+    # a wall beside a door recessed 12 cm behind it: the piece left of the door and the piece right of
+    # it with the lintel above the door, 0.3 m apart (a strip beside the door no camera saw): one wall
+    facing = np.array([0.0, -1.0, 0.0])
+    door = _wall_patch(1.45, 2.6, 0.0, 2.15, 0.12, rng)
+    right = np.vstack([_wall_patch(1.6, 2.6, 2.2, 2.5, 0.0, rng), _wall_patch(2.6, 4.0, 0.0, 2.5, 0.0, rng)])
+    for gap_room_max_m, n_walls in ((0.5, 1), (0.0, 2)):
+        pm = PlaneMap(VOXEL, TrackConfig(gap_room_max_m=gap_room_max_m))
+        pm.integrate([fragment_from_points(_wall_patch(0.0, 1.3, 0.0, 2.5, 0.0, rng), facing),
+                      fragment_from_points(door, facing)], 0)
+        pm.integrate([fragment_from_points(right, facing)], 1)
+        walls = [p for p in pm.planes() if abs(p.offset) < 0.05]
+        assert len(walls) == n_walls and all(p.label == "wall" for p in walls) and len(pm) == n_walls + 1
+    # wall pieces either side of the door with no lintel, 1.1 m apart: they stay apart
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(_wall_patch(0.0, 1.5, 0.0, 2.5, 0.0, rng), facing),
+                  fragment_from_points(door, facing)], 0)
+    pm.integrate([fragment_from_points(_wall_patch(2.6, 4.0, 0.0, 2.5, 0.0, rng), facing)], 1)
+    assert len([p for p in pm.planes() if abs(p.offset) < 0.05]) == 2

@@ -53,6 +53,10 @@ class MapUpdate:
     matches: dict[int, int] = field(default_factory=dict)
 
 
+#: labels of the room's own surfaces (core.labels): their pieces merge across short gaps
+_ROOM_SURFACES = frozenset({"floor", "ceiling", "wall"})
+
+
 @dataclass
 class _Record:
     """A map plane and its support: sorted voxel keys, one fused point per voxel, observation counts."""
@@ -413,7 +417,9 @@ class PlaneMap:
         the floor seen between them). The gap is hidden where a third plane lies in front of it or crosses
         it (up to ``gap_look_front_m``: furniture in front of a wall or on the floor). Mostly hidden and
         hardly seen through: the pieces are one plane. A gap that was simply never observed keeps the
-        pieces apart. Returns absorbed id -> survivor id.
+        pieces apart, except between two pieces of one room surface (both labelled floor, ceiling or
+        wall) at most ``gap_room_max_m`` apart: those merge whatever the gap shows (a recessed door
+        seen behind a wall, a strip of floor no camera saw). Returns absorbed id -> survivor id.
         """
         cfg = self.config
         alias: dict[int, int] = {}
@@ -425,6 +431,7 @@ class PlaneMap:
         cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
         t_behind = np.arange(2.0 * vs, cfg.gap_look_behind_m + 1e-9, vs)
         t_front = np.arange(0.0, cfg.gap_look_front_m + 1e-9, vs)
+        labels = self._labels() if cfg.gap_room_max_m > 0 else {}
         queue = list(ids)
         while queue:
             ia = queue.pop(0)
@@ -455,7 +462,10 @@ class PlaneMap:
                 uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
                 dist, near = tree_a.query(uv_b)
                 jb = int(np.argmin(dist))
-                if not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb], t_behind, t_front):
+                room_pair = labels.get(ra.id) in _ROOM_SURFACES and labels.get(ra.id) == labels.get(rb.id)
+                short_room_gap = room_pair and float(dist[jb]) <= cfg.gap_room_max_m
+                if not short_room_gap and not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb],
+                                                               t_behind, t_front):
                     continue
                 pts = np.concatenate([ra.points, rb.points])
                 wts = np.concatenate([ra.counts, rb.counts])
