@@ -141,7 +141,15 @@ def render_planes(meshes: list, K: np.ndarray, pose: np.ndarray, width: int, hei
             continue  # the camera lies in the plane: it sees the plane edge-on
         back[mi] = dist > 0
         polys = []
-        for tri in np.asarray(mesh.faces):
+        tris = np.asarray(mesh.faces)
+        side = vc[tris] @ clip[:, :3].T + clip[:, 3]                      # (F, 3 corners, 5 planes)
+        inside = (side >= 0).all(axis=(1, 2))      # the whole triangle in the frustum: nothing to clip
+        outside = (side < 0).all(axis=1).any(axis=1)  # all corners beyond one plane: nothing left
+        if inside.any():
+            t3 = vc[tris[inside]]
+            polys.extend(np.stack([fx * t3[..., 0] / t3[..., 2] + cx - 0.5,
+                                   fy * t3[..., 1] / t3[..., 2] + cy - 0.5], axis=-1))
+        for tri in tris[~inside & ~outside]:
             poly = clip_polygon(vc[tri], clip)
             if len(poly) >= 3:
                 polys.append(np.stack([fx * poly[:, 0] / poly[:, 2] + cx - 0.5,
