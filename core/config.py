@@ -188,6 +188,11 @@ class TrackConfig:
     gap_max_seen_fraction: float = 0.2
     #: ... and at least this fraction has a plane in front of it or crossing it
     gap_min_hidden_fraction: float = 0.5
+    #: horizontal planes (floors, ceilings, table tops) within this angle of parallel to the main floor are made
+    #: exactly parallel to it, their offsets refitted: stereo tilts a far ceiling by up to a degree, which puts its
+    #: far side many centimetres off; the floor's own normal, not +z, so that a slightly wrong up axis does no
+    #: harm, degrees (0 = off)
+    level_snap_deg: float = 2.0
     #: a voxel owned by another plane changes owner only if its new point is this much closer
     #: to the new plane than to the owner's plane, metres
     steal_margin_m: float = 0.01

@@ -336,3 +336,35 @@ def test_pieces_of_a_room_surface_merge_across_a_short_gap_whatever_it_shows():
                   fragment_from_points(door, facing)], 0)
     pm.integrate([fragment_from_points(_wall_patch(2.6, 4.0, 0.0, 2.5, 0.0, rng), facing)], 1)
     assert len([p for p in pm.planes() if abs(p.offset) < 0.05]) == 2
+
+
+def _tilted_patch(x0: float, x1: float, y0: float, y1: float, z: float, tilt_deg: float, rng) -> np.ndarray:
+    """Points (2 cm grid, 3 mm noise) of a rectangle at height z at its x0 edge, rising along x by tilt_deg."""
+    xs, ys = np.meshgrid(np.arange(x0, x1, 0.02), np.arange(y0, y1, 0.02))
+    zs = z + (xs - x0) * np.tan(np.radians(tilt_deg))
+    pts = np.stack([xs.ravel(), ys.ravel(), zs.ravel()], 1)
+    return pts + rng.normal(0, 0.003, pts.shape)
+
+
+def test_horizontal_planes_nearly_parallel_to_the_floor_are_made_level():
+    rng = np.random.default_rng(5)
+    up = np.array([0.0, 0.0, 1.0])
+    floor = _horizontal_patch(-1.0, 3.0, -1.0, 2.0, 0.0, rng)
+    table = _tilted_patch(0.0, 1.2, 0.0, 0.8, 0.75, 1.0, rng)        # 1 degree off level
+    ramp = _tilted_patch(1.6, 2.8, 0.0, 0.8, 0.3, 5.0, rng)          # a real slope
+    ceiling = _tilted_patch(-1.0, 3.0, -1.0, 2.0, 2.6, -0.8, rng)     # 0.8 degree off, seen from below
+    for level_snap_deg in (2.0, 0.0):
+        pm = PlaneMap(VOXEL, TrackConfig(level_snap_deg=level_snap_deg))
+        pm.integrate([fragment_from_points(floor, up), fragment_from_points(table, up), fragment_from_points(ramp, up),
+                      fragment_from_points(ceiling, -up)], 0)
+        planes = sorted(pm.planes(), key=lambda p: float(np.mean(p.points[:, 2])))
+        assert [p.label for p in planes] == ["floor", "horizontal", "horizontal", "ceiling"]
+        floor_n = planes[0].normal
+        tilt = [angle_deg(p.normal, floor_n if p.normal @ floor_n > 0 else -floor_n) for p in planes[1:]]
+        if level_snap_deg > 0:
+            assert tilt[1] < 1e-6 and tilt[2] < 1e-6           # the table and the ceiling: level
+            assert abs(tilt[0] - 5.0) < 0.3                      # the ramp keeps its slope
+            # the level table's offset: its mean height (0.75 m + half the 1 degree rise over 1.2 m)
+            assert abs(-planes[2].offset / planes[2].normal[2] - (0.75 + 0.6 * np.tan(np.radians(1.0)))) < 0.005
+        else:
+            assert abs(tilt[1] - 1.0) < 0.1 and abs(tilt[2] - 0.8) < 0.1

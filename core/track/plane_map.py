@@ -72,9 +72,10 @@ class _Record:
 
 
 def fit_plane(points: np.ndarray, weights: np.ndarray, reference_normal: np.ndarray, huber_scale_m: float,
-              trim_m: float, iterations: int = 3) -> tuple[np.ndarray, float]:
+              trim_m: float, iterations: int = 3, fixed_normal: bool = False) -> tuple[np.ndarray, float]:
     """Robust weighted plane fit (Huber IRLS, points beyond ``trim_m`` ignored); the normal is oriented
-    like ``reference_normal``. Returns (unit normal, offset in metres)."""
+    like ``reference_normal``, or is ``reference_normal`` (unit) itself with ``fixed_normal`` (only the
+    offset is fitted). Returns (unit normal, offset in metres)."""
     w = weights.astype(np.float64)
     n, d = reference_normal, 0.0
     for it in range(iterations + 1):
@@ -86,10 +87,11 @@ def fit_plane(points: np.ndarray, weights: np.ndarray, reference_normal: np.ndar
             if w.sum() <= 0:
                 break
         c = (w[:, None] * points).sum(0) / w.sum()
-        q = points - c
-        cov = (w[:, None] * q).T @ q / w.sum()
-        n_new = np.linalg.eigh(cov)[1][:, 0]
-        n = n_new if n_new @ reference_normal >= 0 else -n_new
+        if not fixed_normal:
+            q = points - c
+            cov = (w[:, None] * q).T @ q / w.sum()
+            n_new = np.linalg.eigh(cov)[1][:, 0]
+            n = n_new if n_new @ reference_normal >= 0 else -n_new
         d = float(-n @ c)
     return n / np.linalg.norm(n), d
 
@@ -106,6 +108,8 @@ class PlaneMap:
         self._records: dict[int, _Record] = {}
         self._next_id = 1
         self._lock = threading.RLock()
+        #: (id, unit normal) of the main floor while a fragment is fused (``_level_reference``)
+        self._level: tuple[int, np.ndarray] | None = None
         #: None: the geometric rule (gates + Hungarian); else an object with ``assign(MatchInputs)``
         #: (core.track.learned.LearnedMatcher)
         self.matcher = None
@@ -258,7 +262,13 @@ class PlaneMap:
             touched.add(tid)
             matches[i] = tid
 
-        for pid in sorted(touched):
+        # the main floor first (fitted freely), then the others, levelled to its new normal
+        self._level = None
+        first = self._level_reference()
+        if first is not None and first[0] in touched:
+            self._refit(first[0])
+        self._level = self._level_reference()
+        for pid in sorted(touched - ({first[0]} if first is not None else set())):
             self._refit(pid)
         emptied = {pid for pid in touched if pid in self._records and len(self._records[pid].keys) == 0}
         for pid in emptied:
@@ -327,13 +337,32 @@ class PlaneMap:
         rec.keys, rec.points, rec.counts = rec.keys[keep], rec.points[keep], rec.counts[keep]
         rec.cache = None
 
+    def _level_reference(self) -> tuple[int, np.ndarray] | None:
+        """(id, unit normal) of the main floor: the up-facing map plane (within ``label_angle_deg`` of +z)
+        with the most support, at least ``label_min_area_m2``; None when there is none or levelling is off."""
+        cfg = self.config
+        if cfg.level_snap_deg <= 0 or not self._records:
+            return None
+        cos_up = np.cos(np.radians(cfg.label_angle_deg))
+        min_voxels = cfg.label_min_area_m2 / self.voxel_size_m ** 2
+        best = max((r for r in self._records.values() if r.normal[2] >= cos_up and len(r.keys) >= min_voxels),
+                   key=lambda r: (len(r.keys), -r.id), default=None)
+        return None if best is None else (best.id, best.normal / np.linalg.norm(best.normal))
+
     def _refit(self, pid: int) -> None:
-        """Refit from the plane's support points; drop (and free) support points far from the new plane."""
+        """Refit from the plane's support points; drop (and free) support points far from the new plane.
+        A horizontal plane within ``level_snap_deg`` of parallel to the main floor (``_level_reference``)
+        is made parallel to it: only its offset is fitted."""
         rec = self._records.get(pid)
         if rec is None or len(rec.keys) < 3:
             return
         cfg = self.config
         n, d = fit_plane(rec.points, rec.counts, rec.normal, cfg.huber_scale_m, cfg.max_support_distance_m)
+        if self._level is not None and self._level[0] != pid:
+            up = self._level[1]
+            if abs(float(n @ up)) >= np.cos(np.radians(cfg.level_snap_deg)):
+                n, d = fit_plane(rec.points, rec.counts, up if n @ up > 0 else -up, cfg.huber_scale_m,
+                                 cfg.max_support_distance_m, fixed_normal=True)
         far = np.abs(rec.points @ n + d) > cfg.max_support_distance_m
         if far.any() and (~far).sum() >= 3:
             self._grid.assign(unpack(rec.keys[far]), 0)
