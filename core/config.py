@@ -188,10 +188,10 @@ class TrackConfig:
     gap_max_seen_fraction: float = 0.2
     #: ... and at least this fraction has a plane in front of it or crossing it
     gap_min_hidden_fraction: float = 0.5
-    #: horizontal planes (floors, ceilings, table tops) within this angle of parallel to the main floor are made
-    #: exactly parallel to it, their offsets refitted: stereo tilts a far ceiling by up to a degree, which puts its
-    #: far side many centimetres off; the floor's own normal, not +z, so that a slightly wrong up axis does no
-    #: harm, degrees (0 = off)
+    #: horizontal planes (floors, ceilings, table tops) within this angle of level are made exactly level, their
+    #: offsets refitted: stereo tilts a far ceiling by up to a degree, which puts its far side many centimetres
+    #: off. Level is +z when the main floor is within this angle of it, else (a world whose up axis is off)
+    #: the main floor's own normal, degrees (0 = off)
     level_snap_deg: float = 2.0
     #: a voxel owned by another plane changes owner only if its new point is this much closer
     #: to the new plane than to the owner's plane, metres

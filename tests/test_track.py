@@ -366,5 +366,15 @@ def test_horizontal_planes_nearly_parallel_to_the_floor_are_made_level():
             assert abs(tilt[0] - 5.0) < 0.3                      # the ramp keeps its slope
             # the level table's offset: its mean height (0.75 m + half the 1 degree rise over 1.2 m)
             assert abs(-planes[2].offset / planes[2].normal[2] - (0.75 + 0.6 * np.tan(np.radians(1.0)))) < 0.005
+            assert angle_deg(floor_n, up) < 1e-6                 # a level floor is made exactly level
         else:
             assert abs(tilt[1] - 1.0) < 0.1 and abs(tilt[2] - 0.8) < 0.1
+    # a world whose up axis is 3 degrees off: the floor keeps its tilt and the others are made parallel to it
+    c, s_ = np.cos(np.radians(3.0)), np.sin(np.radians(3.0))
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(floor @ turn.T, turn @ up), fragment_from_points(table @ turn.T, turn @ up),
+                  fragment_from_points(ceiling @ turn.T, -(turn @ up))], 0)
+    planes = sorted(pm.planes(), key=lambda p: float(np.mean(p.points @ (turn @ up))))
+    assert abs(angle_deg(planes[0].normal, up) - 3.0) < 0.1
+    assert angle_deg(planes[1].normal, planes[0].normal) < 1e-6 and angle_deg(-planes[2].normal, planes[0].normal) < 1e-6

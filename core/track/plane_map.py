@@ -262,13 +262,14 @@ class PlaneMap:
             touched.add(tid)
             matches[i] = tid
 
-        # the main floor first (fitted freely), then the others, levelled to its new normal
+        # in a tilted world the main floor first (fitted freely), then the others levelled to its new normal
         self._level = None
         first = self._level_reference()
-        if first is not None and first[0] in touched:
-            self._refit(first[0])
+        free = {first[0]} if first is not None and first[0] is not None and first[0] in touched else set()
+        for pid in free:
+            self._refit(pid)
         self._level = self._level_reference()
-        for pid in sorted(touched - ({first[0]} if first is not None else set())):
+        for pid in sorted(touched - free):
             self._refit(pid)
         emptied = {pid for pid in touched if pid in self._records and len(self._records[pid].keys) == 0}
         for pid in emptied:
@@ -337,9 +338,12 @@ class PlaneMap:
         rec.keys, rec.points, rec.counts = rec.keys[keep], rec.points[keep], rec.counts[keep]
         rec.cache = None
 
-    def _level_reference(self) -> tuple[int, np.ndarray] | None:
-        """(id, unit normal) of the main floor: the up-facing map plane (within ``label_angle_deg`` of +z)
-        with the most support, at least ``label_min_area_m2``; None when there is none or levelling is off."""
+    def _level_reference(self) -> tuple[int | None, np.ndarray] | None:
+        """What horizontal planes are levelled to: (None, +z) when the main floor (the up-facing map plane,
+        within ``label_angle_deg`` of +z, with the most support, at least ``label_min_area_m2``) lies within
+        ``level_snap_deg`` of level, the world's up being right; else (its id, its unit normal), so that a
+        world whose up axis is a little off does not tilt every plane. None when there is no main floor
+        or levelling is off."""
         cfg = self.config
         if cfg.level_snap_deg <= 0 or not self._records:
             return None
@@ -347,12 +351,17 @@ class PlaneMap:
         min_voxels = cfg.label_min_area_m2 / self.voxel_size_m ** 2
         best = max((r for r in self._records.values() if r.normal[2] >= cos_up and len(r.keys) >= min_voxels),
                    key=lambda r: (len(r.keys), -r.id), default=None)
-        return None if best is None else (best.id, best.normal / np.linalg.norm(best.normal))
+        if best is None:
+            return None
+        n = best.normal / np.linalg.norm(best.normal)
+        if n[2] >= np.cos(np.radians(cfg.level_snap_deg)):
+            return None, np.array([0.0, 0.0, 1.0])
+        return best.id, n
 
     def _refit(self, pid: int) -> None:
         """Refit from the plane's support points; drop (and free) support points far from the new plane.
-        A horizontal plane within ``level_snap_deg`` of parallel to the main floor (``_level_reference``)
-        is made parallel to it: only its offset is fitted."""
+        A horizontal plane within ``level_snap_deg`` of level (``_level_reference``: +z, or the main floor's
+        normal in a tilted world) is made exactly level: only its offset is fitted."""
         rec = self._records.get(pid)
         if rec is None or len(rec.keys) < 3:
             return
