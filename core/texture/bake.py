@@ -182,19 +182,13 @@ def _texels_in_view(p: _PlaneTexels, view: _ViewContext, subset: np.ndarray | No
     return idx[keep]
 
 
-def _pixels_with_owner(image: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """(h * w, 4) float32 per pixel of a view: the image's RGB and the index of the plane the pixel
-    shows (-1 none), so that one gather fetches both."""
-    return np.concatenate([image.reshape(-1, image.shape[2]).astype(np.float32),
-                           index.reshape(-1, 1).astype(np.float32)], axis=1)
-
-
-def _sample_plane(pixels: np.ndarray, shape: tuple[int, int], plane: int, x: np.ndarray, y: np.ndarray):
-    """Bilinear colours (N, 3) float32 at pixel coords (centres at +0.5) of a (h, w) = ``shape`` view
-    whose ``pixels`` are ``_pixels_with_owner``, using only the pixels that show ``plane`` (no colour
-    bleeds in from neighbouring planes). Returns (colours, ok): ok where at least half of the
-    bilinear weight fell on the plane's own pixels."""
-    h, w = shape
+def _sample_plane(image: np.ndarray, index: np.ndarray, plane: int, x: np.ndarray, y: np.ndarray):
+    """Bilinear colours (N, 3) float32 at pixel coords (centres at +0.5) using only the pixels that
+    show ``plane`` (no colour bleeds in from neighbouring planes). Returns (colours, ok): ok where
+    at least half of the bilinear weight fell on the plane's own pixels."""
+    h, w = index.shape
+    flat_img = image.reshape(-1, image.shape[2])
+    flat_idx = index.reshape(-1)
     xf, yf = np.clip(x - 0.5, 0, w - 1), np.clip(y - 0.5, 0, h - 1)
     x0, y0 = xf.astype(np.int64), yf.astype(np.int64)  # floor: both are >= 0
     ax, ay = (xf - x0).astype(np.float32), (yf - y0).astype(np.float32)
@@ -205,19 +199,17 @@ def _sample_plane(pixels: np.ndarray, shape: tuple[int, int], plane: int, x: np.
     total = np.zeros(len(x), np.float32)
     for lin, wgt in ((base, (1 - ax) * (1 - ay)), (base + dx, ax * (1 - ay)),
                      (base + dy, (1 - ax) * ay), (base + dx + dy, ax * ay)):
-        px = pixels[lin]
-        wgt = wgt * (px[:, 3] == plane)
-        colour += px[:, :3] * wgt[:, None]
+        wgt = wgt * (flat_idx[lin] == plane)
+        colour += flat_img[lin] * wgt[:, None]
         total += wgt
     ok = total >= 0.5
     colour[ok] /= total[ok, None]
     return colour, ok
 
 
-def _observe(view: _ViewContext, pixels: np.ndarray, pts: np.ndarray, plane: int, normal: np.ndarray,
+def _observe(view: _ViewContext, image: np.ndarray, pts: np.ndarray, plane: int, normal: np.ndarray,
              config: MeshConfig):
-    """Project texel points (T, 3) into a view and colour the ones it sees (``pixels``: the view's
-    image as ``_pixels_with_owner``). Returns, for those:
+    """Project texel points (T, 3) into a view and colour the ones it sees. Returns, for those:
     (indices into pts, colours (n, 3), x, y pixel coords, cosine of the view angle, distance
     metres, back (bool: seen from behind the plane's front side))."""
     frame = view.frame
@@ -244,7 +236,7 @@ def _observe(view: _ViewContext, pixels: np.ndarray, pts: np.ndarray, plane: int
         ds = frame.depth_m[ys, xs]
         tol = config.occlusion_tolerance_m + 0.02 * z
         keep &= (ds <= 0) | (np.abs(z - ds) <= tol)  # the sensor saw this surface, not another
-    col, ok = _sample_plane(pixels, view.index.shape, plane, x[keep], y[keep])
+    col, ok = _sample_plane(image, view.index, plane, x[keep], y[keep])
     sel = np.flatnonzero(keep)[ok]
     return idx[sel], col[ok], x[sel], y[sel], cos[sel], dist[sel], side[sel] < 0
 
@@ -330,7 +322,7 @@ def bake_textures(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_ind
             continue
         small = _downscaled(frame, _GAIN_IMAGE_WIDTH_PX)
         view = _view_context(small, meshes, frames, config, with_feather=False)
-        blurred = _pixels_with_owner(cv2.GaussianBlur(small.color, (0, 0), 1.0), view.index)
+        blurred = cv2.GaussianBlur(small.color, (0, 0), 1.0)
         for pi, p in enumerate(planes):
             idx = _texels_in_view(p, view, subset=p.coarse)
             if len(idx) == 0:
@@ -350,12 +342,11 @@ def bake_textures(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_ind
         view = _view_context(frame, meshes, frames, config, with_feather=True)
         h, w = frame.color.shape[:2]
         gain = gains[vi].astype(np.float32)
-        pixels = _pixels_with_owner(frame.color, view.index)
         for pi, p in enumerate(planes):
             idx = _texels_in_view(p, view)
             if len(idx) == 0:
                 continue
-            seen, col, x, y, cos, dist, back = _observe(view, pixels, p.points[idx], pi, p.frame.front, config)
+            seen, col, x, y, cos, dist, back = _observe(view, frame.color, p.points[idx], pi, p.frame.front, config)
             if len(seen) == 0:
                 continue
             idx = idx[seen]
