@@ -108,8 +108,8 @@ class PlaneMap:
         self._records: dict[int, _Record] = {}
         self._next_id = 1
         self._lock = threading.RLock()
-        #: (id, unit normal) of the main floor while a fragment is fused (``_level_reference``)
-        self._level: tuple[int, np.ndarray] | None = None
+        #: what horizontal planes are levelled to while a fragment is fused (``_level_reference``)
+        self._level: tuple[int | None, np.ndarray] | None = None
         #: None: the geometric rule (gates + Hungarian); else an object with ``assign(MatchInputs)``
         #: (core.track.learned.LearnedMatcher)
         self.matcher = None
@@ -262,10 +262,10 @@ class PlaneMap:
             touched.add(tid)
             matches[i] = tid
 
-        # in a tilted world the main floor first (fitted freely), then the others levelled to its new normal
+        # in a tilted world the main floor is refitted first (freely), and the others levelled to its new normal
         self._level = None
         first = self._level_reference()
-        free = {first[0]} if first is not None and first[0] is not None and first[0] in touched else set()
+        free = {first[0]} if first is not None and first[0] in touched else set()
         for pid in free:
             self._refit(pid)
         self._level = self._level_reference()
