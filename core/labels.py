@@ -11,6 +11,8 @@ import numpy as np
 
 #: a floor (ceiling) is within this height of the lowest (highest) large up- (down-) facing plane, metres
 FLOOR_CEILING_TOLERANCE_M = 0.15
+#: the labels of the surfaces that bound the room (the others are furniture and fittings)
+ROOM_SURFACE_LABELS = frozenset({"floor", "ceiling", "wall"})
 
 
 def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list[float], *,

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from ..config import MeshConfig
+from ..labels import ROOM_SURFACE_LABELS
 from ..planes import Plane, PlaneMesh
 from .basis import plane_basis
 from .outline import HiddenCues, RasterOutline, support_outline
@@ -35,10 +36,6 @@ _VERTICAL_NZ = 0.1
 #: points nearer a plane than this (metres) are neither in front of it nor behind it (its own
 #: neighbourhood: touching planes, noise)
 _FILL_MIN_GAP_M = 0.08
-#: planes that bound the room hide what lies beyond them, which is no part of the planes they meet
-#: (the floor outside an L-shaped room's inner corner), so only the other planes (furniture) cast
-#: shadows for the filling of hidden parts
-_ROOM_BOUNDARY_LABELS = ("floor", "ceiling", "wall")
 #: a room wall in front of a wall-labelled plane within this angle of parallel to it stops that
 #: plane's filling down to the floor (the plane is recessed behind it: a window's back), degrees
 _RECESS_MAX_ANGLE_DEG = 30.0
@@ -85,7 +82,8 @@ def lowpoly_polygon(outline: RasterOutline, config: MeshConfig,
             break
         if abs(signed_area(contour)) < config.min_hole_area_m2:
             continue
-        if len(douglas_peucker_closed(contour, config.lowpoly_tolerance_m)) > _DP_SKIP_FACTOR * config.max_polygon_vertices:
+        dp_vertices = len(douglas_peucker_closed(contour, config.lowpoly_tolerance_m))
+        if dp_vertices > _DP_SKIP_FACTOR * config.max_polygon_vertices:
             continue  # it would not come down to the vertex cap (see lowpoly_ring)
         hole = simplify_ring(contour, config.lowpoly_tolerance_m, config.regularise_angle_deg,
                              axis_prior_deg=axis_prior_deg)
@@ -218,7 +216,9 @@ class _RoomFacts:
 
     @classmethod
     def of(cls, planes: list[Plane]) -> "_RoomFacts":
-        bounding = [p for p in planes if p.label in _ROOM_BOUNDARY_LABELS]
+        # planes that bound the room hide what lies beyond them, which is no part of the planes they meet
+        # (the floor outside an L-shaped room's inner corner): only the other planes cast shadows
+        bounding = [p for p in planes if p.label in ROOM_SURFACE_LABELS]
         normals = {int(p.id): np.asarray(p.normal, float) / np.linalg.norm(p.normal) for p in bounding}
         floor_z, ceiling_z = _room_heights(planes)
         return cls(normals, floor_z, ceiling_z)

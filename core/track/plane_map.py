@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import TrackConfig
-from ..labels import label_planes
+from ..labels import ROOM_SURFACE_LABELS, label_planes
 from ..planes import Plane
 from .matching import assign, fragment_voxels, match_cost, overlap_table
 from .voxel_grid import BlockVoxelGrid, pack, unpack, voxel_coords
@@ -51,10 +51,6 @@ class MapUpdate:
     removed: list[int]
     candidates: list[int] = field(default_factory=list)
     matches: dict[int, int] = field(default_factory=dict)
-
-
-#: labels of the room's own surfaces (core.labels): their pieces merge across short gaps
-_ROOM_SURFACES = frozenset({"floor", "ceiling", "wall"})
 
 
 @dataclass
@@ -500,7 +496,7 @@ class PlaneMap:
                 uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
                 dist, near = tree_a.query(uv_b)
                 jb = int(np.argmin(dist))
-                room_pair = labels.get(ra.id) in _ROOM_SURFACES and labels.get(ra.id) == labels.get(rb.id)
+                room_pair = labels.get(ra.id) in ROOM_SURFACE_LABELS and labels.get(ra.id) == labels.get(rb.id)
                 short_room_gap = room_pair and float(dist[jb]) <= cfg.gap_room_max_m
                 if not short_room_gap and not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb],
                                                                t_behind, t_front):
