@@ -396,6 +396,35 @@ def test_fill_that_hides_what_a_neighbour_sees_is_dropped():
     assert (hole & (dense > 0)).sum() < 0.05 * hole.sum()
 
 
+def test_points_on_a_grazing_surface_do_not_hide_its_own_measurements():
+    """A neighbour sees a ceiling at a grazing angle: its depth changes by ~20 % from one pixel row to the
+    next. Points on that ceiling which project between pixel centres hide none of its measurements (the
+    nearest pixel alone would say some lie behind them); points 20 % in front of it hide them all."""
+    from planarrecon_blender.core.geometry import mvs_planar as planar
+
+    h, w, f = 120, 160, 100.0
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    v_c = np.arange(h) + 0.5
+    y_n = (v_c - h / 2) / f                              # camera y of each row's ray (y down)
+    ceiling_m = 0.2                                      # the plane y = -0.2 m, just above the camera
+    depth = np.where(y_n < -0.02, -ceiling_m / np.minimum(y_n, -1e-9), 0.0)[:, None].repeat(w, 1)
+    src_from_ref = np.eye(4)
+    src_from_ref[0, 3] = 1.0                             # a 1 m baseline: the disparity tolerance stays small
+    view = planar.NeighbourView(np.zeros((h, w, 3), np.float32), depth.astype(np.float32), K, src_from_ref,
+                                np.ones(3, np.float32))
+    cfg = planar.PlanarFillConfig()
+    rows = np.arange(48, 58)                             # row boundaries above the centre: 2-7 m away
+    u = np.full(len(rows), 80.3)
+    v = rows.astype(float) + 0.02                        # just below the boundary: row `rows` is nearest
+    z = -ceiling_m / ((v - h / 2) / f)                   # on the plane
+    nearest = depth[np.round(v - 0.5).astype(int), 80]
+    assert (nearest > z * (1 + cfg.free_space_rel_tol)).sum() >= 5   # the grazing case this is about
+    met, behind = planar._hidden_measurements(u, v, z, view, h, w, cfg)
+    assert met.all() and not behind.any()
+    met, behind = planar._hidden_measurements(u, v, 0.8 * z, view, h, w, cfg)
+    assert met.all() and behind.all()
+
+
 def test_one_edge_does_not_fix_a_plane():
     """Points of a single 3D line (a wall's edge) fit many planes: no plane is accepted; an L of two edges
     fixes one."""

@@ -402,6 +402,29 @@ def _project(points_cam: np.ndarray, view: NeighbourView, height: int, width: in
     return u, v, z, inside
 
 
+def _hidden_measurements(u: np.ndarray, v: np.ndarray, z: np.ndarray, view: NeighbourView, height: int,
+                         width: int, cfg: PlanarFillConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(met, behind) of filled points projected into a neighbour at (u, v) (inside the image) with depth z
+    there (metres): met where the nearest pixel has a measurement; behind where the point hides it, i.e.
+    every measured pixel of the 2x2 cell around (u, v) lies farther than the free-space tolerance. The cell,
+    not the nearest pixel alone: on a surface seen at a grazing angle (a ceiling strip above far walls)
+    the depth changes by several percent from one pixel to the next, and a point that projects next to
+    an edge would otherwise hide the measurement across it."""
+    col = np.clip((u - 0.5).round().astype(int), 0, width - 1)
+    row = np.clip((v - 0.5).round().astype(int), 0, height - 1)
+    met = view.depth[row, col] > 0
+    rel_tol = np.maximum(cfg.free_space_rel_tol, cfg.free_space_disparity_px * z / max(view.focal_baseline_px_m, 1e-9))
+    far = z * (1.0 + rel_tol)
+    c0 = np.clip(np.floor(u - 0.5).astype(int), 0, max(width - 2, 0))
+    r0 = np.clip(np.floor(v - 0.5).astype(int), 0, max(height - 2, 0))
+    behind = met.copy()
+    for dr in (0, 1):
+        for dc in (0, 1):
+            ds = view.depth[np.minimum(r0 + dr, height - 1), np.minimum(c0 + dc, width - 1)]
+            behind &= ~((ds > 0) & (ds <= far))
+    return met, behind
+
+
 def _bilinear_rgb(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """img (h, w, 3) at pixel coordinates (u, v) (pixel centres at +0.5), bilinear; (N, 3)."""
     h, w = img.shape[:2]
@@ -450,14 +473,7 @@ def check_fill(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[Neig
         cs = _bilinear_rgb(view.rgb, u[inside], v[inside]) * view.gain
         diff = np.abs(cs - colours_ref[inside]).mean(1)
         best_diff[inside] = np.minimum(best_diff[inside], diff)
-        col = np.clip((u[inside] - 0.5).round().astype(int), 0, width - 1)
-        row = np.clip((v[inside] - 0.5).round().astype(int), 0, height - 1)
-        ds = view.depth[row, col]
-        met = ds > 0
-        zi = z[inside]
-        rel_tol = np.maximum(cfg.free_space_rel_tol,
-                             cfg.free_space_disparity_px * zi / max(view.focal_baseline_px_m, 1e-9))
-        behind = met & (ds > zi * (1.0 + rel_tol))
+        met, behind = _hidden_measurements(u[inside], v[inside], z[inside], view, height, width, cfg)
         n_met += int(met.sum())
         n_behind += int(behind.sum())
         idx = np.flatnonzero(inside)
@@ -779,15 +795,9 @@ def cross_check_fills(fills: list[Fill], rays: np.ndarray, views: list[Neighbour
             u, v, z, inside = _project(X, view, height, width)
             if not inside.any():
                 continue
-            col = np.clip((u[inside] - 0.5).round().astype(int), 0, width - 1)
-            row = np.clip((v[inside] - 0.5).round().astype(int), 0, height - 1)
-            ds = view.depth[row, col]
-            zi = z[inside]
-            rel_tol = np.maximum(cfg.free_space_rel_tol,
-                                 cfg.free_space_disparity_px * zi / max(view.focal_baseline_px_m, 1e-9))
-            met = ds > 0
+            met, behind = _hidden_measurements(u[inside], v[inside], z[inside], view, height, width, cfg)
             n_met += int(met.sum())
-            n_behind += int((met & (ds > zi * (1.0 + rel_tol))).sum())
+            n_behind += int(behind.sum())
         if n_met < cfg.min_free_space_met or n_behind <= cfg.max_cross_fraction * n_met:
             kept.append(f)
     return kept
