@@ -180,6 +180,11 @@ class TrackConfig:
     #: are at most this far apart merge whatever the gap shows: a door recessed in a wall, or a strip of floor
     #: no camera saw, is part of one wall or floor, metres (0 = off)
     gap_room_max_m: float = 0.5
+    #: two pieces of the floor, or of the ceiling, whose closest support points are at most this far apart
+    #: merge unless the gap was seen through (a third plane behind it: an opening, a stairwell): the room's
+    #: floor and ceiling are each one surface, and what lies between two pieces of them was simply not
+    #: observed (a ceiling's strips above far walls, in an RGB-only capture), metres (0 = off)
+    gap_level_max_m: float = 3.0
     #: ... looking this far behind the gap for a third plane, metres
     gap_look_behind_m: float = 2.0
     #: ... looking this far in front of the gap for an occluding plane, metres

@@ -13,6 +13,8 @@ import numpy as np
 FLOOR_CEILING_TOLERANCE_M = 0.15
 #: the labels of the surfaces that bound the room (the others are furniture and fittings)
 ROOM_SURFACE_LABELS = frozenset({"floor", "ceiling", "wall"})
+#: the room's level surfaces: each is one continuous surface across the room
+LEVEL_ROOM_LABELS = frozenset({"floor", "ceiling"})
 
 
 def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list[float], *,

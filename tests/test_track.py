@@ -285,11 +285,13 @@ def test_coplanar_pieces_merge_across_a_hidden_gap_but_not_across_a_seen_through
     pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.75, rng), up)], 1)
     heights = sorted(round(-p.offset / p.normal[2], 2) for p in pm.planes())
     assert heights == [0.0, 0.75, 0.75]
-    # the same gap, never observed (nothing in front, nothing behind): the pieces stay apart
+    # the same gap in a wall, never observed (nothing in front, nothing behind): the pieces stay apart
+    # (floors and ceilings merge across such gaps: see the next tests)
+    facing = np.array([0.0, -1.0, 0.0])
     pm = PlaneMap(VOXEL, TrackConfig())
-    pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.0, rng), up)], 0)
-    pm.integrate([fragment_from_points(_horizontal_patch(1.6, 2.6, 0.0, 1.0, 0.0, rng), up)], 1)
-    assert len(pm) == 2
+    pm.integrate([fragment_from_points(_wall_patch(0.0, 1.0, 0.0, 2.0, 0.0, rng), facing)], 0)
+    pm.integrate([fragment_from_points(_wall_patch(1.6, 2.6, 0.0, 2.0, 0.0, rng), facing)], 1)
+    assert len(pm) == 2 and all(p.label == "wall" for p in pm.planes())
 
 
 def _wall_patch(x0: float, x1: float, z0: float, z1: float, y: float, rng) -> np.ndarray:
@@ -307,8 +309,8 @@ def test_pieces_of_a_room_surface_merge_across_a_short_gap_whatever_it_shows():
     pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.5, 0.0, 1.5, 0.0, rng), up)], 0)
     pm.integrate([fragment_from_points(_horizontal_patch(1.8, 3.0, 0.0, 1.5, 0.0, rng), up)], 1)
     assert [p.label for p in pm.planes()] == ["floor"]
-    # the same with the rule off: two floors
-    pm = PlaneMap(VOXEL, TrackConfig(gap_room_max_m=0.0))
+    # the same with the rule (and the longer one of floors and ceilings) off: two floors
+    pm = PlaneMap(VOXEL, TrackConfig(gap_room_max_m=0.0, gap_level_max_m=0.0))
     pm.integrate([fragment_from_points(_horizontal_patch(0.0, 1.5, 0.0, 1.5, 0.0, rng), up)], 0)
     pm.integrate([fragment_from_points(_horizontal_patch(1.8, 3.0, 0.0, 1.5, 0.0, rng), up)], 1)
     assert len(pm) == 2
@@ -336,6 +338,31 @@ def test_pieces_of_a_room_surface_merge_across_a_short_gap_whatever_it_shows():
                   fragment_from_points(door, facing)], 0)
     pm.integrate([fragment_from_points(_wall_patch(2.6, 4.0, 0.0, 2.5, 0.0, rng), facing)], 1)
     assert len([p for p in pm.planes() if abs(p.offset) < 0.05]) == 2
+
+
+def test_pieces_of_the_floor_or_ceiling_merge_across_a_long_gap_not_seen_through():
+    rng = np.random.default_rng(12)
+    up = np.array([0.0, 0.0, 1.0])
+    floor = _horizontal_patch(-0.5, 5.5, -0.5, 3.0, 0.0, rng)
+    # two strips of a ceiling 1.2 m apart (what an RGB-only capture gives above far walls): one ceiling
+    a, b = _horizontal_patch(0.0, 2.0, 0.0, 2.5, 2.6, rng), _horizontal_patch(3.2, 5.0, 0.0, 2.5, 2.6, rng)
+    for gap_level_max_m, n_ceilings in ((3.0, 1), (0.0, 2)):
+        pm = PlaneMap(VOXEL, TrackConfig(gap_level_max_m=gap_level_max_m))
+        pm.integrate([fragment_from_points(floor, up), fragment_from_points(a, -up)], 0)
+        pm.integrate([fragment_from_points(b, -up)], 1)
+        assert sorted(p.label for p in pm.planes()) == ["ceiling"] * n_ceilings + ["floor"]
+    # ... but not where the cameras saw through the gap (a skylight's well above it)
+    well = _horizontal_patch(2.1, 3.1, 0.2, 0.6, 3.2, rng)
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(floor, up), fragment_from_points(a, -up), fragment_from_points(well, -up)], 0)
+    pm.integrate([fragment_from_points(b, -up)], 1)
+    assert len([p for p in pm.planes() if abs(p.offset - 2.6) < 0.05]) == 2
+    # two table tops 1.2 m apart stay two planes: they are not the floor
+    tops = [_horizontal_patch(0.0, 1.0, 0.0, 1.0, 0.75, rng), _horizontal_patch(2.2, 3.2, 0.0, 1.0, 0.75, rng)]
+    pm = PlaneMap(VOXEL, TrackConfig())
+    pm.integrate([fragment_from_points(floor, up), fragment_from_points(tops[0], up)], 0)
+    pm.integrate([fragment_from_points(tops[1], up)], 1)
+    assert sorted(p.label for p in pm.planes()) == ["floor", "horizontal", "horizontal"]
 
 
 def _tilted_patch(x0: float, x1: float, y0: float, y1: float, z: float, tilt_deg: float, rng) -> np.ndarray:

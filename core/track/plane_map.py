@@ -15,7 +15,10 @@ and how often each voxel was observed. Per fragment (``integrate``):
    (robust, Huber) from the union of its support points weighted by observation count, and support
    points that end up far from it are dropped; unmatched fragment planes become new map planes;
 4. map planes touched by this fragment that touch each other (26-neighbourhood), agree in normal and
-   offset and fit one plane together are merged; the larger, older plane keeps its id.
+   offset and fit one plane together are merged; the larger, older plane keeps its id;
+5. coplanar planes that do not touch merge across the gap between them where something in front hid it,
+   and pieces of the floor, the ceiling or a wall across short gaps (the floor and the ceiling across
+   longer ones the cameras did not see through): ``_merge_across_gaps``.
 
 Planes are ``normal . x + offset = 0``, unit normals, metres, world frame (z up).
 """
@@ -28,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import TrackConfig
-from ..labels import ROOM_SURFACE_LABELS, label_planes
+from ..labels import LEVEL_ROOM_LABELS, ROOM_SURFACE_LABELS, label_planes
 from ..planes import Plane
 from .matching import assign, fragment_voxels, match_cost, overlap_table
 from .voxel_grid import BlockVoxelGrid, pack, unpack, voxel_coords
@@ -453,7 +456,9 @@ class PlaneMap:
         hardly seen through: the pieces are one plane. A gap that was simply never observed keeps the
         pieces apart, except between two pieces of one room surface (both labelled floor, ceiling or
         wall) at most ``gap_room_max_m`` apart: those merge whatever the gap shows (a recessed door
-        seen behind a wall, a strip of floor no camera saw). Returns absorbed id -> survivor id.
+        seen behind a wall, a strip of floor no camera saw); and two pieces of the floor, or of the
+        ceiling, at most ``gap_level_max_m`` apart merge when their gap was hardly seen through.
+        Returns absorbed id -> survivor id.
         """
         cfg = self.config
         alias: dict[int, int] = {}
@@ -465,7 +470,7 @@ class PlaneMap:
         cos_merge = np.cos(np.radians(cfg.merge_angle_deg))
         t_behind = np.arange(2.0 * vs, cfg.gap_look_behind_m + 1e-9, vs)
         t_front = np.arange(0.0, cfg.gap_look_front_m + 1e-9, vs)
-        labels = self._labels() if cfg.gap_room_max_m > 0 else {}
+        labels = self._labels() if cfg.gap_room_max_m > 0 or cfg.gap_level_max_m > 0 else {}
         queue = list(ids)
         while queue:
             ia = queue.pop(0)
@@ -496,11 +501,15 @@ class PlaneMap:
                 uv_b = np.stack([rb.points @ u_axis, rb.points @ v_axis], 1)
                 dist, near = tree_a.query(uv_b)
                 jb = int(np.argmin(dist))
-                room_pair = labels.get(ra.id) in ROOM_SURFACE_LABELS and labels.get(ra.id) == labels.get(rb.id)
-                short_room_gap = room_pair and float(dist[jb]) <= cfg.gap_room_max_m
-                if not short_room_gap and not self._gap_hidden(ra, rb, ra.points[int(near[jb])], rb.points[jb],
-                                                               t_behind, t_front):
-                    continue
+                pair = labels.get(ra.id) if labels.get(ra.id) == labels.get(rb.id) else None
+                gap_m = float(dist[jb])
+                if not (pair in ROOM_SURFACE_LABELS and gap_m <= cfg.gap_room_max_m):
+                    seen, hidden = self._gap_view(ra, rb, ra.points[int(near[jb])], rb.points[jb], t_behind, t_front)
+                    if seen > cfg.gap_max_seen_fraction:
+                        continue
+                    if not (pair in LEVEL_ROOM_LABELS and gap_m <= cfg.gap_level_max_m) \
+                            and hidden < cfg.gap_min_hidden_fraction:
+                        continue
                 pts = np.concatenate([ra.points, rb.points])
                 wts = np.concatenate([ra.counts, rb.counts])
                 ref = ra.normal if len(ra.keys) >= len(rb.keys) else rb.normal
@@ -518,17 +527,17 @@ class PlaneMap:
             queue.append(survivor.id)          # it may now reach further pieces
         return alias
 
-    def _gap_hidden(self, ra: _Record, rb: _Record, pa: np.ndarray, pb: np.ndarray, t_behind: np.ndarray,
-                    t_front: np.ndarray) -> bool:
-        """Whether the gap segment pa -> pb (support points of ra and rb) is hidden, not seen through: at
-        least ``gap_min_hidden_fraction`` of its samples have a third map plane in front of them (or
-        crossing them) and at most ``gap_max_seen_fraction`` have one behind them."""
+    def _gap_view(self, ra: _Record, rb: _Record, pa: np.ndarray, pb: np.ndarray, t_behind: np.ndarray,
+                  t_front: np.ndarray) -> tuple[float, float]:
+        """(seen, hidden): the fractions of the gap segment pa -> pb (support points of ra and rb) that
+        have a third map plane behind them (seen through) and in front of them or crossing them (hidden);
+        (1, 0) for a gap longer than ``gap_max_m``."""
         cfg = self.config
         vs = self.voxel_size_m
         n = ra.normal
         length = float(np.linalg.norm(pb - pa))
         if length > cfg.gap_max_m:
-            return False
+            return 1.0, 0.0
         s = np.arange(1.5 * vs, length - 1.5 * vs + 1e-9, vs)
         if len(s) == 0:
             s = np.array([0.5 * length])
@@ -540,10 +549,7 @@ class PlaneMap:
             owners = self._grid.owners_around(voxel_coords(col.reshape(-1, 3), vs)).reshape(len(s), -1)
             return ((owners > 0) & (owners != ra.id) & (owners != rb.id)).any(1)
 
-        seen = third_along(-t_behind)
-        hidden = third_along(t_front)
-        return float(seen.mean()) <= cfg.gap_max_seen_fraction and \
-            float(hidden.mean()) >= cfg.gap_min_hidden_fraction
+        return float(third_along(-t_behind).mean()), float(third_along(t_front).mean())
 
     @staticmethod
     def _survivor(ra: _Record, rb: _Record, created: set[int]) -> tuple[_Record, _Record]:
