@@ -110,6 +110,15 @@ class EdgeRefineConfig:
     min_ratio: float = 3.0
     max_wall_colour_diff: float = 30.0
     min_same_share: float = 0.5
+    #: the ceiling's height, from the walls' top edges: searched +-ceiling_search_m around the fragment's
+    #: ceiling (0 = off); it moves when the strongest step is inside that range, at least
+    #: ceiling_min_contrast, ceiling_min_ratio times the median step over the range (a textured wall has
+    #: steps everywhere) and ceiling_min_gain times the step at the current height; the walls are then
+    #: refined again against the moved ceiling
+    ceiling_search_m: float = 0.15
+    ceiling_min_contrast: float = 25.0
+    ceiling_min_ratio: float = 4.0
+    ceiling_min_gain: float = 1.5
 
 
 @dataclass

@@ -182,8 +182,8 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
 def _photo_refined(planes: list, frames: list[Frame], config: Any, edge_config: Any = None) -> list:
     """The fragment's planes moved along their normals to where its keyframes agree best
     (core.detect.photo_refine; RGB-only input, whose plane offsets come from coarse stereo); then the
-    walls without texture, to their strongest edges with the floor and the ceiling
-    (core.detect.edge_refine, when ``edge_config`` is enabled).
+    walls without texture, to their strongest edges with the floor and the ceiling, and the ceiling to
+    the walls' top edges (core.detect.edge_refine, when ``edge_config`` is enabled).
     Planes of another type (from a caller's own detector) pass through unchanged."""
     from .detect.photo_refine import prepare_views, refine_plane_offsets
     from .detect.planes import FragmentPlane
@@ -203,7 +203,7 @@ def _photo_refined(planes: list, frames: list[Frame], config: Any, edge_config: 
         refined, edges = refine_wall_offsets(refined, views, edge_config, skip=[r.points > 0 for r in report])
         moved = [r.shift_m for r in edges if r.shift_m != 0.0]
         if moved:
-            logger.info("edge refinement moved %d walls (by %s cm)", len(moved),
+            logger.info("edge refinement moved %d walls or ceilings (by %s cm)", len(moved),
                         ", ".join(f"{100 * s:+.0f}" for s in moved))
     return refined
 

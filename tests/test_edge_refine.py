@@ -128,3 +128,26 @@ def test_a_near_wall_is_never_searched_beyond_the_range():
               fragment_plane_on(ceiling, 0.0, rng)]
     (moved, _, _), (report, _, _) = refine_wall_offsets(planes, _far_views(quads, 1.6), EdgeRefineConfig())
     assert moved is planes[0], report
+
+
+@pytest.mark.parametrize("lift_m", [0.05, -0.06])
+def test_a_ceiling_a_few_centimetres_off_moves_to_the_walls_top_edge(lift_m):
+    """The ceiling's height from stereo is off by 5-6 cm: the back wall's top edge puts it right, and the
+    wall (placed right) is not pulled off by the wrong height. A ceiling at its height stays."""
+    quads, wall, floor, ceiling = _far_scene()
+    rng = np.random.default_rng(3)
+    views = _far_views(quads, 3.5)
+    planes = [fragment_plane_on(wall, 0.0, rng), fragment_plane_on(floor, 0.0, rng),
+              fragment_plane_on(ceiling, -lift_m, rng)]                  # along the ceiling's normal (down)
+    (moved_wall, _, moved_ceiling), (_, _, ceiling_report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
+    height = float(np.median(moved_ceiling.points[:, 2]))
+    assert abs(height - 2.5) < 0.015, (height, ceiling_report)
+    assert abs(moved_ceiling.offset - ceiling.offset) < 0.015 and abs(ceiling_report.shift_m + lift_m) < 0.015
+    assert abs(moved_wall.offset - wall.offset) < 0.03
+    # searched nowhere (ceiling_search_m = 0) the ceiling keeps its height
+    (_, _, kept), _ = refine_wall_offsets(planes, views, EdgeRefineConfig(ceiling_search_m=0.0))
+    assert kept is planes[2]
+    # at its height it stays
+    planes[2] = fragment_plane_on(ceiling, 0.0, rng)
+    (_, _, same), (_, _, report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
+    assert same is planes[2] and report.shift_m == 0.0

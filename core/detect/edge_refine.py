@@ -24,6 +24,12 @@ where those edges, projected into the fragment's keyframes, show the strongest c
    colour of the wall higher up (``high_m``): the edge of a sofa or a rug in front of the wall is
    no wall-floor edge.
 
+5. the ceiling's height itself comes from coarse stereo or the layout and can be several centimetres
+   off, which moves a far wall by ten or more through its ceiling edge (the edge's height error times
+   the wall's distance over its height above the camera). So after the walls, the ceiling is moved
+   to the height where the walls' top edges, at their refined offsets, show the strongest colour step
+   (``refine_ceiling_height``), and when it moves the walls are refined again against it.
+
 Only walls without photometric evidence are tried (the caller's ``skip``). Planes are
 ``normal . x + offset = 0`` with the normal on the observed side, world metres, z up; poses
 camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at image
@@ -38,6 +44,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..config import EdgeRefineConfig
+from ..geometry.mvs_ceiling import wall_line_contrast
 from .photo_refine import GrayViews, _project, _sample, prepare_views
 from .planes import FragmentPlane
 
@@ -241,13 +248,74 @@ def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: floa
     return moved, report
 
 
+def _is_wall(plane: FragmentPlane, config: EdgeRefineConfig) -> bool:
+    return abs(float(plane.normal[2])) <= config.max_wall_abs_nz and len(plane.points) >= config.min_points
+
+
+def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views: list[GrayViews],
+                          config: EdgeRefineConfig) -> float | None:
+    """The ceiling's height (world z, metres) within +-ceiling_search_m of ``ceiling_z_m`` where the top
+    edges of ``walls`` show the strongest colour step (sum over RGB of the median step across each
+    wall's line, averaged over the walls and keyframes that see it), or None when that step is not clear
+    (see EdgeRefineConfig) or nothing sees the lines."""
+    if config.ceiling_search_m <= 0 or not walls:
+        return None
+    heights = ceiling_z_m + np.arange(-config.ceiling_search_m, config.ceiling_search_m + 1e-9, config.step_m)
+    total = np.zeros(len(heights))
+    count = np.zeros(len(heights))
+    rgb_views = [np.stack([v.images[i] for v in views], -1) for i in range(len(views[0].images))]
+    for wall in walls:
+        n = np.asarray(wall.normal, np.float64)
+        pts = np.asarray(wall.points, np.float64)
+        for i, rgb in enumerate(rgb_views):
+            res = wall_line_contrast(rgb, views[0].K[i], views[0].c2w[i], n, float(wall.offset), pts, heights,
+                                     line_step_m=config.line_step_m, min_samples=config.min_samples,
+                                     edge_offset_px=config.edge_offset_px)
+            if res is not None:
+                total += res[0]
+                count += res[1]
+    if not count.any():
+        return None
+    contrast = total / np.maximum(count, 1)
+    k = int(np.argmax(contrast))
+    k0 = int(np.argmin(np.abs(heights - ceiling_z_m)))
+    typical = float(np.median(contrast[count > 0]))
+    if not (0 < k < len(heights) - 1 and contrast[k] >= config.ceiling_min_contrast
+            and contrast[k] >= config.ceiling_min_ratio * typical
+            and contrast[k] >= config.ceiling_min_gain * contrast[k0]):
+        return None
+    return float(heights[k])
+
+
 def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], config: EdgeRefineConfig,
                         skip: list[bool] | None = None) -> tuple[list[FragmentPlane], list[EdgeRefinement]]:
-    """Every wall of a fragment (not in ``skip``) refined by its floor and ceiling edges."""
+    """Every wall of a fragment (not in ``skip``) refined by its floor and ceiling edges; then the
+    ceiling's height by the walls' top edges and, when it moved, the walls again (the ceiling's entry
+    in the report then holds its offset change)."""
     floor = _level_plane(planes, True, config.level_min_cos, config.level_band_m)
     ceiling = _level_plane(planes, False, config.level_min_cos, config.level_band_m)
     floor_z = None if floor is None else float(np.median(floor.points[:, 2]))
     ceiling_z = None if ceiling is None else float(np.median(ceiling.points[:, 2]))
+    out, report = _refined_walls(planes, floor_z, ceiling_z, views, config, skip)
+    if ceiling is None:
+        return out, report
+    height = refine_ceiling_height([p for p in out if _is_wall(p, config)], ceiling_z, views, config)
+    if height is None or abs(height - ceiling_z) < 0.5 * config.step_m:
+        return out, report
+    i = next(k for k, p in enumerate(planes) if p is ceiling)
+    lift = height - ceiling_z
+    n = np.asarray(ceiling.normal, np.float64)
+    moved = replace(ceiling, offset=float(ceiling.offset) - float(n[2]) * lift,
+                    points=(np.asarray(ceiling.points, np.float64) + [0.0, 0.0, lift]).astype(np.float32))
+    planes = [moved if k == i else p for k, p in enumerate(planes)]
+    out, report = _refined_walls(planes, floor_z, height, views, config, skip)
+    report[i] = EdgeRefinement(float(moved.offset) - float(ceiling.offset))
+    return out, report
+
+
+def _refined_walls(planes: list[FragmentPlane], floor_z: float | None, ceiling_z: float | None,
+                   views: list[GrayViews], config: EdgeRefineConfig,
+                   skip: list[bool] | None) -> tuple[list[FragmentPlane], list[EdgeRefinement]]:
     out, report = [], []
     for i, plane in enumerate(planes):
         if skip is not None and skip[i]:

@@ -53,17 +53,21 @@ class CeilingEdgeConfig:
     min_ratio: float = 5.0
 
 
-def _wall_curve(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.ndarray, offset_w: float,
-                wall_points_w: np.ndarray, heights_m: np.ndarray, cfg: CeilingEdgeConfig):
-    """(contrast (Z,), counted (Z,) bool) of one wall's line in one keyframe at each height: the sum over
-    RGB of the median step across the projected line (0 where fewer than min_samples points are inside)."""
+def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.ndarray, offset_w: float,
+                       wall_points_w: np.ndarray, heights_m: np.ndarray, *, line_step_m: float, min_samples: int,
+                       edge_offset_px: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(contrast (Z,), counted (Z,) bool) of one wall's horizontal line in one keyframe at each height
+    (world z, metres): the sum over RGB of the median step across the projected line between the pixels
+    ``edge_offset_px`` above and below it, with points every ``line_step_m`` over the wall's extent
+    (0 where fewer than ``min_samples`` points are inside); None when the wall is too short. K: the
+    intrinsics of ``rgb`` (pixels); pose camera-to-world."""
     n = np.array([normal_w[0], normal_w[1], 0.0])
     n /= np.linalg.norm(n)
     along = np.cross(n, [0.0, 0.0, 1.0])
     t = wall_points_w @ along
     lo, hi = np.percentile(t, [3.0, 97.0])
-    ts = np.arange(lo, hi, cfg.line_step_m)
-    if len(ts) < cfg.min_samples:
+    ts = np.arange(lo, hi, line_step_m)
+    if len(ts) < min_samples:
         return None
     foot = -offset_w * n                                     # the wall's point at z = 0 nearest the origin
     line = foot + ts[None, :, None] * along + heights_m[:, None, None] * np.array([0.0, 0.0, 1.0])  # (Z, T, 3)
@@ -81,15 +85,15 @@ def _wall_curve(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.n
     uv_up, _ = project(line + np.array([0.0, 0.0, 0.02]))
     up = uv_up - uv
     up /= np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-9)
-    above_uv, under_uv = uv + cfg.edge_offset_px * up, uv - cfg.edge_offset_px * up
-    m = cfg.edge_offset_px + 1.0
+    above_uv, under_uv = uv + edge_offset_px * up, uv - edge_offset_px * up
+    m = edge_offset_px + 1.0
     for q in (above_uv, under_uv):
         ok &= (q[:, 0] >= m) & (q[:, 0] <= w - m) & (q[:, 1] >= m) & (q[:, 1] <= h - m)
     img = rgb.astype(np.float32)
     step = _bilinear_rgb(img, above_uv[:, 0], above_uv[:, 1]) - _bilinear_rgb(img, under_uv[:, 0], under_uv[:, 1])
     Z, T = line.shape[:2]
     ok = ok.reshape(Z, T)
-    counted = ok.sum(1) >= cfg.min_samples
+    counted = ok.sum(1) >= min_samples
     step = np.where(ok[..., None], step.reshape(Z, T, 3), np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN rows: heights whose line is outside
@@ -122,7 +126,8 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
             on = np.abs(pts @ n_w + d_w) <= cfg.wall_rel_tol * dist
             if on.sum() < cfg.min_wall_px:
                 continue
-            res = _wall_curve(images[r], Ks[r], pose, n_w, d_w, pts[on], heights, cfg)
+            res = wall_line_contrast(images[r], Ks[r], pose, n_w, d_w, pts[on], heights, line_step_m=cfg.line_step_m,
+                                     min_samples=cfg.min_samples, edge_offset_px=cfg.edge_offset_px)
             if res is None:
                 continue
             total += res[0]
