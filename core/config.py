@@ -248,6 +248,10 @@ class MeshConfig:
     #: this far in front shadows it from most keyframe cameras (the wall under a desk; a wall is then
     #: also closed down to the floor and up to the ceiling), metres; 0 = off
     fill_hidden_m: float = 1.5
+    #: gaps up to about this wide between parts of a floor's, a ceiling's or a wall's support are closed
+    #: where the cameras saw nothing behind them (a strip beside a door that no camera saw: the tracking
+    #: merged those parts into one plane, TrackConfig.gap_room_max_m), metres; 0 = off (with fill_hidden_m)
+    bridge_room_gaps_m: float = 0.5
     #: disconnected parts of a plane's support (a floor on both sides of a bed) are meshed when at
     #: least this large, square metres; the largest part always is
     min_part_area_m2: float = 0.15

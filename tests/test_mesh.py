@@ -356,6 +356,31 @@ def test_parts_of_a_plane_hidden_by_other_planes_are_filled_but_openings_seen_th
     assert w_closed.area > w.area + 0.8                                          # nothing seen behind: filled behind the cabinet
 
 
+def test_a_strip_of_a_room_wall_no_camera_saw_is_closed_but_not_one_seen_through():
+    """A wall (4 x 2.5 m, facing -y) whose support has a 0.3 m strip from floor to ceiling that no camera
+    saw: one polygon with the strip. With the next room's wall seen 1 m behind the strip it stays open;
+    likewise with the bridging off, and for a plane that is no room surface."""
+    wall_q = Quad(3, np.array([0.0, 3.0, 0.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 4.0, 2.5,
+                  np.zeros((8, 8, 3), np.uint8))
+    wall_pts = quad_points(wall_q, holes=[(1.6, 1.9, -1, 3.0)])
+    floor = Plane(1, np.array([0, 0, 1.0]), 0.0, quad_points(floor_quad(4.0, 3.0)), 1.0, label="floor")
+
+    def wall_mesh(label: str, *others: Plane, config: MeshConfig = MeshConfig()):
+        wall = Plane(3, np.array([0, -1.0, 0]), 3.0, wall_pts, float(len(wall_pts)), label=label)
+        (m,) = [m for m in build_plane_meshes([wall, floor, *others], config) if m.plane_id == 3]
+        return m
+
+    closed = wall_mesh("wall")
+    assert not closed.more_outlines and closed.area == pytest.approx(4.0 * 2.5, rel=0.03)
+    beyond = Quad(5, np.array([1.5, 4.0, 0.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 0.5, 2.5,
+                  np.zeros((8, 8, 3), np.uint8))
+    seen = wall_mesh("wall", Plane(5, np.array([0, -1.0, 0]), 4.0, quad_points(beyond), 1.0, label="wall"))
+    off = wall_mesh("wall", config=MeshConfig(bridge_room_gaps_m=0.0))
+    other = wall_mesh("other")
+    for m in (seen, off, other):                                          # the 0.75 m2 strip stays open
+        assert m.area == pytest.approx(4.0 * 2.5 - 0.3 * 2.5, rel=0.03) and m.area < closed.area - 0.6, m.area
+
+
 def test_hidden_filling_takes_the_front_from_the_cameras():
     """The bed-over-floor case with the floor's normal pointing down: with the cameras (above the
     floor) the front is found all the same and the floor is closed under the bed; without them the

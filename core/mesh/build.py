@@ -180,10 +180,12 @@ def _camera_shadows(n: np.ndarray, d: float, basis, occluders_m: np.ndarray,
 
 
 def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray, owner: np.ndarray,
-                 room: "_RoomFacts", reach_m: float, camera_centres_m: np.ndarray | None) -> HiddenCues | None:
+                 room: "_RoomFacts", reach_m: float, camera_centres_m: np.ndarray | None,
+                 bridge_m: float = 0.0) -> HiddenCues | None:
     """The ``HiddenCues`` of ``plane`` from the other planes' support ``points`` (N, 3) world metres
     (``owner``: their plane ids) up to ``reach_m`` in front of it and behind it, and from the
-    cameras ((K, 3) world metres, which also tell the plane's front side); None when off."""
+    cameras ((K, 3) world metres, which also tell the plane's front side); ``bridge_m`` for a floor,
+    ceiling or wall (``HiddenCues.bridge_m``); None when off."""
     if reach_m <= 0 or len(points) == 0:
         return None
     n, d = _front_side(plane, camera_centres_m)
@@ -191,7 +193,8 @@ def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray
     other = owner != int(plane.id)
     front = other & (signed > _FILL_MIN_GAP_M) & (signed <= reach_m)
     behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
-    cues = HiddenCues(in_front=basis.to_2d(points[front]), behind=basis.to_2d(points[behind]))
+    cues = HiddenCues(in_front=basis.to_2d(points[front]), behind=basis.to_2d(points[behind]),
+                      bridge_m=bridge_m if plane.label in ROOM_SURFACE_LABELS else 0.0)
     furniture = front & ~np.isin(owner, list(room.boundary_normals))
     if camera_centres_m is not None and len(camera_centres_m) and furniture.any():
         cues.shadows = _camera_shadows(n, d, basis, points[furniture], camera_centres_m)
@@ -271,7 +274,8 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
             continue
         basis = plane_basis(plane.normal, plane.offset)
         pts_2d = basis.to_2d(pts)
-        hidden = _hidden_cues(plane, basis, pts_2d, all_points, owner, room, config.fill_hidden_m, camera_centres_m)
+        hidden = _hidden_cues(plane, basis, pts_2d, all_points, owner, room, config.fill_hidden_m, camera_centres_m,
+                              config.bridge_room_gaps_m)
         outline = support_outline(pts_2d, config.support_spacing_m, config.close_gaps_m,
                                   config.min_hole_area_m2, config.min_part_area_m2, hidden)
         if outline is None:

@@ -88,6 +88,9 @@ class HiddenCues:
         to v_low and up to v_high, so a wall hidden behind furniture reaches the floor...
     recessed: (R, 2) ... except where a room wall's points lie in front of the plane (projected
         straight): there the plane is recessed behind that wall (a window's back) and stops.
+    bridge_m: for a floor, a ceiling or a wall: gaps up to about this wide between parts of the support
+        (a morphological close) are filled too, where nothing was seen behind them: one surface of the
+        room, with a strip that no camera saw.
     """
 
     in_front: np.ndarray | None = None
@@ -95,10 +98,11 @@ class HiddenCues:
     shadows: list[np.ndarray] | None = None
     v_range_m: tuple[float, float] | None = None
     recessed: np.ndarray | None = None
+    bridge_m: float = 0.0
 
     def any_cover(self) -> bool:
         return (self.in_front is not None and len(self.in_front) > 0) or \
-            (self.shadows is not None and any(len(s) for s in self.shadows))
+            (self.shadows is not None and any(len(s) for s in self.shadows)) or self.bridge_m > 0
 
 
 def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
@@ -197,8 +201,8 @@ def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, c
                  close_k: int = 1) -> np.ndarray:
     """``mask`` plus its hidden cells (``HiddenCues``): inside the convex hull of ``mask`` the cells
     that ``cues.in_front`` covers or most cameras' shadows cover; in the columns below and above
-    (``cues.v_range_m``) the shadowed cells that no room wall is in front of; never near
-    ``cues.behind``. The shadowed cells are closed with an elliptic ``close_k`` x ``close_k`` kernel
+    (``cues.v_range_m``) the shadowed cells that no room wall is in front of; the gaps a close of
+    ``cues.bridge_m`` fills; never near ``cues.behind``. The shadowed cells are closed with an elliptic ``close_k`` x ``close_k`` kernel
     (cells) like the support; filled cells are kept only where they join the support."""
     ys, xs = np.nonzero(mask)
     if len(xs) < 3:
@@ -225,6 +229,14 @@ def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, c
         if close_k > 1:  # a shadow begins a little off its occluder's edge: bridge that gap as in the support
             union = cv2.morphologyEx(union, cv2.MORPH_CLOSE,
                                      cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_k, close_k)))
+    if cues.bridge_m > 0:
+        k = int(round(cues.bridge_m / cell))
+        k += 1 - k % 2
+        if k > 1:
+            # zeros beyond the raster, whose padding is narrower than this kernel
+            closed = cv2.morphologyEx(union, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)),
+                                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
+            union |= closed & not_seen_through
     # only the filled regions that join the support: a region hidden all round tells nothing about
     # whether the plane goes there
     n, labels = cv2.connectedComponents(union, connectivity=8)
