@@ -202,8 +202,9 @@ def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, c
     """``mask`` plus its hidden cells (``HiddenCues``): inside the convex hull of ``mask`` the cells
     that ``cues.in_front`` covers or most cameras' shadows cover; in the columns below and above
     (``cues.v_range_m``) the shadowed cells that no room wall is in front of; the gaps a close of
-    ``cues.bridge_m`` fills; never near ``cues.behind``. The shadowed cells are closed with an elliptic ``close_k`` x ``close_k`` kernel
-    (cells) like the support; filled cells are kept only where they join the support."""
+    ``cues.bridge_m`` fills; never near ``cues.behind``. The shadowed cells are closed with an elliptic
+    ``close_k`` x ``close_k`` kernel (cells) like the support; filled cells are kept only where they
+    join the support."""
     ys, xs = np.nonzero(mask)
     if len(xs) < 3:
         return mask
