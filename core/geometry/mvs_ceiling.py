@@ -89,7 +89,7 @@ def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_
     m = edge_offset_px + 1.0
     for q in (above_uv, under_uv):
         ok &= (q[:, 0] >= m) & (q[:, 0] <= w - m) & (q[:, 1] >= m) & (q[:, 1] <= h - m)
-    img = rgb.astype(np.float32)
+    img = rgb.astype(np.float32, copy=False)           # the edge refinement passes float32 already
     step = _bilinear_rgb(img, above_uv[:, 0], above_uv[:, 1]) - _bilinear_rgb(img, under_uv[:, 0], under_uv[:, 1])
     Z, T = line.shape[:2]
     ok = ok.reshape(Z, T)
