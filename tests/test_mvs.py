@@ -585,6 +585,12 @@ def test_room_wall_yaw_from_frames_across_the_sequence():
     yaw = room_wall_yaw_deg(Sequence(), 4, 48)
     assert yaw is not None and abs((yaw - 25.0 + 45.0) % 90.0 - 45.0) < 1.0
     assert room_wall_yaw_deg(Sequence(), 0, 48) is None
+    # the segments are found in threads: the same lines, in frame order, for any number of them
+    from planarrecon_blender.core.geometry.mvs_lines import sequence_line_yaws
+    one, three = sequence_line_yaws(Sequence(), 4, 48, workers=1), sequence_line_yaws(Sequence(), 4, 48, workers=3)
+    assert len(one[0]) == 3 and all(len(y) > 0 for y in one[0])
+    for a, b in zip(one[0] + one[1], three[0] + three[1]):
+        np.testing.assert_array_equal(a, b)
 
 
 def _layout_keyframe(hole_rgb, floor_rgb=(200, 190, 180), hole_labels=1):

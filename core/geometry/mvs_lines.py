@@ -17,6 +17,7 @@ camera-to-world with OpenCV camera axes in the z-up world.
 from __future__ import annotations
 
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
@@ -138,24 +139,40 @@ def dominant_yaw(yaws: list[np.ndarray], weights: list[np.ndarray], *, min_peak_
     return float((peak + 0.5 + np.average(diff[near], weights=wt[near])) % 90.0), ratio
 
 
-def sequence_line_yaws(sequence, n_frames: int, max_frames: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def sequence_line_yaws(sequence, n_frames: int, max_frames: int,
+                       workers: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """``horizontal_line_yaws`` of up to ``max_frames`` frames of a FrameSequence spread evenly over its
-    first ``n_frames``: (yaws per frame, weights per frame). One frame is held at a time; frames that
-    fail to load are skipped here (whoever reads them for real reports them)."""
+    first ``n_frames``: (yaws per frame, weights per frame). Frames are read one after the other while
+    ``workers`` threads (0: one per CPU core, at most 4) find their segments (OpenCV's LSD releases the
+    GIL), so at most 2 x workers + 1 frames are held at a time; frames that fail to load are skipped here (whoever reads them for real
+    reports them). The result does not depend on ``workers``."""
+    from collections import deque
+
     from ..errors import PlanarReconError
 
     yaws, weights = [], []
     if n_frames <= 0 or max_frames <= 0:
         return yaws, weights
-    for i in np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(int)):
-        try:
-            f = sequence.frame(int(i))
-        except PlanarReconError:
-            continue
-        if np.all(np.isfinite(f.pose)):
-            y, w = horizontal_line_yaws(f.color, np.asarray(f.K_color, float), np.asarray(f.pose, float))
-            yaws.append(y)
-            weights.append(w)
+    workers = int(workers) if workers > 0 else min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planarrecon-lines") as pool:
+        pending = deque()
+
+        def collect(limit: int) -> None:
+            while len(pending) > limit:
+                y, w = pending.popleft().result()
+                yaws.append(y)
+                weights.append(w)
+
+        for i in np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(int)):
+            try:
+                f = sequence.frame(int(i))
+            except PlanarReconError:
+                continue
+            if np.all(np.isfinite(f.pose)):
+                pending.append(pool.submit(horizontal_line_yaws, f.color, np.asarray(f.K_color, float),
+                                           np.asarray(f.pose, float)))
+                collect(2 * workers)
+        collect(0)
     return yaws, weights
 
 
