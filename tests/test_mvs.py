@@ -681,6 +681,105 @@ def test_layout_floor_takes_the_floor_part_of_a_hole_and_not_the_wall_on_it():
     assert not np.any(filled_rows < 40)                              # and none of the wall
 
 
+def _checker_floor_views(baseline_m=0.9):
+    """A 160x120 keyframe 1.5 m above a checkered floor (0.25 m squares of two colours), looking level
+    along +y, with a striped panel (0.8 x 0.9 m) standing 2.5 m ahead; and one neighbour `baseline_m` to
+    the right. Rendered with 3x3 supersampling. Stereo depth only on rows 110-119 (the floor next to the
+    camera); rows 76-109 are textured pixels (label 0) without depth, rows 0-75 one uniform region.
+    Returns (depth, labels, rgb, rays, views, pose, true floor depth (h, w), panel mask (h, w))."""
+    from planarrecon_blender.core.geometry.mvs_planar import NeighbourView
+
+    h, w, ss = 120, 160, 3
+    K = np.array([[60.0, 0.0, 80.0], [0.0, 60.0, 60.0], [0.0, 0.0, 1.0]])
+    R = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # camera x, y (down), z -> world x, -z, y
+
+    def shoot(centre):
+        v, u = np.meshgrid((np.arange(h * ss) + 0.5) / ss, (np.arange(w * ss) + 0.5) / ss, indexing="ij")
+        d = R @ np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # world rays, camera z = 1
+        t_floor = np.where(d[2] < -1e-9, -centre[2] / np.minimum(d[2], -1e-9), np.inf)
+        t_panel = np.where(d[1] > 1e-9, (2.5 - centre[1]) / np.maximum(d[1], 1e-9), np.inf)
+        hit = centre[:, None] + d * t_panel
+        t_panel[(np.abs(hit[0]) > 0.4) | (hit[2] < 0) | (hit[2] > 0.9)] = np.inf
+        on_floor = centre[:, None] + d * np.where(np.isfinite(t_floor), t_floor, 0.0)
+        squares = (np.floor(on_floor[0] / 0.25) + np.floor(on_floor[1] / 0.25)) % 2
+        col = np.where(np.isfinite(t_floor)[:, None],
+                       np.where(squares[:, None] > 0, [[150.0, 60, 50]], [[60.0, 60, 130]]), [[128.0, 128, 128]])
+        stripes = np.floor(np.where(np.isfinite(t_panel), hit[0], 0.0) / 0.04) % 2
+        panel = t_panel < t_floor
+        col[panel] = np.where(stripes[panel, None] > 0, [[230.0, 230, 230]], [[40.0, 40, 40]])
+        img = col.reshape(h, ss, w, ss, 3).mean((1, 3))
+        depth_floor = np.where(np.isfinite(t_floor), t_floor, 0.0).reshape(h, ss, w, ss)[:, ss // 2, :, ss // 2]
+        return np.round(img).astype(np.uint8), depth_floor, panel.reshape(h, ss, w, ss).any((1, 3))
+
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = R, [0.0, 0.0, 1.5]
+    rgb, floor_depth, panel = shoot(np.array([0.0, 0.0, 1.5]))
+    src_rgb, _, _ = shoot(np.array([baseline_m, 0.0, 1.5]))
+    v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(h * w)])
+    depth = np.zeros((h, w), np.float32)
+    depth[110:] = floor_depth[110:]  # the ray parameter is the camera z-depth (rays have z = 1)
+    labels = np.zeros((h, w), np.int32)
+    labels[:76] = 1
+    src_from_ref = np.eye(4)
+    src_from_ref[0, 3] = -baseline_m
+    view = NeighbourView(src_rgb.astype(np.float32), np.zeros((h, w), np.float32), K, src_from_ref,
+                         np.ones(3, np.float32))
+    return depth, labels, rgb, rays, [view], pose, floor_depth, panel
+
+
+@pytest.mark.parametrize("textured", [True, False])
+def test_layout_floor_fills_a_textured_floor_but_not_a_textured_panel_on_it(textured):
+    """A tiled floor's textured pixels get no stereo depth (the repeating squares are ambiguous) and are
+    no uniform region: the floor's layout plane fills them, each pixel checked against the neighbour, but
+    not the striped panel standing on it (through the floor plane its stripes land elsewhere in the
+    neighbour). With layout_textured off they stay empty."""
+    from planarrecon_blender.core.geometry.mvs_layout import layout_fills
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    depth, labels, rgb, rays, views, pose, floor_depth, panel = _checker_floor_views()
+    fills, _ = layout_fills(depth, labels, [], rgb, rays, views, pose, [(np.array([0.0, 0.0, 1.0]), 0.0)],
+                            PlanarFillConfig(layout_textured=textured), min_depth_m=0.3, max_depth_m=6.0)
+    filled = np.zeros(120 * 160, np.float32)
+    for f in fills:
+        filled[f.pixels] = f.depth_m
+    filled = filled.reshape(120, 160)
+    floor_px = np.zeros((120, 160), bool)
+    floor_px[81:110] = True  # within 6 m
+    floor_px &= ~panel
+    if not textured:
+        assert not (filled[76:110] > 0).any()
+        return
+    got = floor_px & (filled > 0)
+    assert got.sum() > 0.8 * floor_px.sum(), (got.sum(), floor_px.sum())
+    np.testing.assert_allclose(filled[got], floor_depth[got], rtol=0.01)
+    assert (filled[panel] > 0).sum() < 0.2 * panel.sum(), ((filled[panel] > 0).sum(), panel.sum())
+
+
+def test_photo_optimum_offset_points_from_a_plane_slightly_off_towards_the_true_one():
+    """The tiled floor of _checker_floor_views through the true floor plane, and through planes 5 and
+    10 cm too high and 5 cm too low: the colours agree best at the true plane (vertex near 0 steps)
+    and, for a plane off, on its side towards the truth (the step is one pixel of disparity, 6-8 cm
+    here)."""
+    from planarrecon_blender.core.geometry.mvs_planar import photo_optimum_offset, plane_depth
+
+    depth, labels, rgb, rays, views, pose, floor_depth, panel = _checker_floor_views()
+    mask = np.zeros((120, 160), bool)
+    mask[81:110] = True
+    px = np.flatnonzero((mask & ~panel).reshape(-1))
+    colours = rgb.reshape(-1, 3)[px].astype(np.float32)
+    R, t = pose[:3, :3], pose[:3, 3]
+    found = {}
+    for height_m in (0.0, 0.05, 0.1, -0.05):
+        n_cam, d_cam = R.T @ np.array([0.0, 0.0, 1.0]), -height_m + t[2]
+        dz, _ = plane_depth(n_cam, d_cam, rays[:, px])
+        found[height_m], step_m = photo_optimum_offset((rays[:, px] * dz).T, colours, views, 120, 160, d_cam)
+        assert 0.05 < step_m < 0.09
+    assert abs(found[0.0]) < 0.2, found
+    assert found[0.05] > 0.5 and found[0.1] > found[0.05], found  # too high: the colours want it lower
+    assert found[-0.05] < -0.5, found
+
+
 @pytest.mark.slow
 def test_fine_refinement_sharpens_the_depth(textured_room):
     """The per-pixel refinement on images twice the working size (fine_scale 2) against the sweep's own

@@ -14,6 +14,11 @@ fills the remaining holes of the uniform regions, one connected hole at a time, 
   - the depths around and in the hole support it: some lie on it, few behind it (a room surface hides
     nothing; furniture in front is fine),
   - and the neighbour keyframes agree (mvs_planar.check_fill: colour under the plane, free space).
+The textured pixels the stereo left empty (a tiled floor: its repeating squares make the matching
+ambiguous, and tiles too small to be regions of their own) are filled the same way, one connected hole of
+them at a time, with two more tests: the colours agree best on the plane, not a little in front of or
+behind it (mvs_planar.photo_optimum_offset, where one pixel of disparity is at most 10 cm), and each
+pixel is kept only where its own colour agrees with a neighbour's.
 
 Units: metres; poses 4x4 camera-to-world with OpenCV camera axes in the z-up world.
 """
@@ -25,7 +30,8 @@ import math
 import cv2
 import numpy as np
 
-from .mvs_planar import (Fill, NeighbourView, PlanarFillConfig, _crop, _hides_little, check_fill, plane_depth)
+from .mvs_planar import (Fill, NeighbourView, PlanarFillConfig, _crop, _hides_little, check_fill, photo_optimum_offset,
+                         plane_depth)
 
 
 def _world_plane(fill: Fill, pose: np.ndarray) -> tuple[np.ndarray, float]:
@@ -139,7 +145,10 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                  cfg: PlanarFillConfig, *, min_depth_m: float, max_depth_m: float,
                  second: tuple[int, ...] = ()) -> tuple[list[Fill], dict]:
     """Fills from the room's bounding planes (layout_planes) for the remaining holes of one keyframe's
-    uniform regions (labels > 0, no stereo depth, no fill yet). The planes listed in ``second`` (indices
+    uniform regions (labels > 0, no stereo depth, no fill yet) and, with cfg.layout_textured, of its
+    textured pixels (labels 0): those only where one pixel of disparity resolves the plane to
+    cfg.layout_textured_max_step_m and the colours agree best on the plane (photo_optimum_offset), and
+    each pixel only where its own colour agrees with a neighbour's. The planes listed in ``second`` (indices
     into planes_w) are tested after the others' fills are in place: a ceiling found from the walls' top
     edges (core/geometry/mvs_ceiling.py) has those walls' fills for its rim. Returns (new fills, stats)."""
     h, w = depth.shape
@@ -153,8 +162,6 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     for f in fills:
         current[f.pixels] = f.depth_m
         fill_normal[f.pixels] = f.normal_cam
-    holes = (labels.reshape(-1) > 0) & (current <= 0)
-    n, comp, cstats, _ = cv2.connectedComponentsWithStats(holes.reshape(h, w).astype(np.uint8), connectivity=4)
     min_area = max(1.0, cfg.min_region_fraction * h * w)
     ring = cfg.support_ring_px
     k1 = np.ones((2 * ring + 1, 2 * ring + 1), np.uint8)
@@ -162,41 +169,53 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     current_hw = current.reshape(h, w)
     # floors and ceilings get the colour test below
     horizontal = [abs(float(n_w[2])) > 0.9 for n_w, _ in planes_w]
-    parts = []  # (plane, crop rows, crop cols, hole pixels' crop coordinates, their pixels and depths, region)
-    for c in range(1, n):
-        if cstats[c, cv2.CC_STAT_AREA] < min_area:
-            continue
-        rs, cs = _crop(*cstats[c, :4], 2 * ring + 2, h, w)
-        hole = comp[rs, cs] == c
-        yy, xx = np.nonzero(hole)
-        px = (yy + rs.start) * w + (xx + cs.start)
-        r_px = rays[:, px]
-        depth_k = np.full((len(planes_cam), len(px)), np.inf)
-        for k, (nc, dc) in enumerate(planes_cam):
-            dz, cos = plane_depth(nc, dc, r_px)
-            ok = (dz > 0) & (cos >= cfg.min_ray_cosine)
-            depth_k[k, ok] = dz[ok]
-        choice = np.argmin(depth_k, 0)
-        dz = depth_k[choice, np.arange(len(px))]
-        ok = np.isfinite(dz) & (dz >= min_depth_m) & (dz <= max_depth_m)
-        label_px = labels.reshape(-1)[px]
-        for k in np.unique(choice[ok]):
-            in_k = ok & (choice == k)
-            # a floor or ceiling takes each uniform region of the hole on its own: one hole can join the
-            # floor's continuation and a uniform wall standing on it, whose rim on the floor is all floor
-            split = cfg.layout_max_colour_diff > 0 and horizontal[int(k)]
-            for sel in ([in_k & (label_px == lab) for lab in np.unique(label_px[in_k])] if split else [in_k]):
-                if sel.sum() < min_area:
-                    continue
-                region = int(label_px[np.flatnonzero(sel)[0]] if split else label_px[0])
-                parts.append((int(k), rs, cs, yy[sel], xx[sel], px[sel], dz[sel], region, split))
+    # (plane, crop rows, crop cols, hole pixels' crop coordinates, their pixels and depths, region, colour
+    # test, textured): the holes of uniform regions, then (cfg.layout_textured) those of the textured pixels
+    parts = []
+    uniform = labels.reshape(-1) > 0
+    fb_max = max((v.focal_baseline_px_m for v in views), default=0.0)
+    for textured in (False, True) if cfg.layout_textured else (False,):
+        holes = (~uniform if textured else uniform) & (current <= 0)
+        n, comp, cstats, _ = cv2.connectedComponentsWithStats(holes.reshape(h, w).astype(np.uint8),
+                                                              connectivity=8 if textured else 4)
+        for c in range(1, n):
+            if cstats[c, cv2.CC_STAT_AREA] < min_area:
+                continue
+            rs, cs = _crop(*cstats[c, :4], 2 * ring + 2, h, w)
+            hole = comp[rs, cs] == c
+            yy, xx = np.nonzero(hole)
+            px = (yy + rs.start) * w + (xx + cs.start)
+            r_px = rays[:, px]
+            depth_k = np.full((len(planes_cam), len(px)), np.inf)
+            for k, (nc, dc) in enumerate(planes_cam):
+                dz, cos = plane_depth(nc, dc, r_px)
+                ok = (dz > 0) & (cos >= cfg.min_ray_cosine)
+                depth_k[k, ok] = dz[ok]
+            choice = np.argmin(depth_k, 0)
+            dz = depth_k[choice, np.arange(len(px))]
+            ok = np.isfinite(dz) & (dz >= min_depth_m) & (dz <= max_depth_m)
+            label_px = labels.reshape(-1)[px]
+            for k in np.unique(choice[ok]):
+                in_k = ok & (choice == k)
+                # a floor or ceiling takes each uniform region of the hole on its own: one hole can join the
+                # floor's continuation and a uniform wall standing on it, whose rim on the floor is all floor.
+                # Textured pixels need no colour test: each is checked against the neighbours on its own
+                split = cfg.layout_max_colour_diff > 0 and horizontal[int(k)] and not textured
+                for sel in ([in_k & (label_px == lab) for lab in np.unique(label_px[in_k])] if split else [in_k]):
+                    if sel.sum() < min_area:
+                        continue
+                    if textured and abs(planes_cam[int(k)][1]) * float(np.median(dz[sel])) \
+                            > cfg.layout_textured_max_step_m * fb_max:
+                        continue  # one pixel of disparity there is more than the step (photo_optimum_offset)
+                    region = int(label_px[np.flatnonzero(sel)[0]] if split else label_px[0])
+                    parts.append((int(k), rs, cs, yy[sel], xx[sel], px[sel], dz[sel], region, split, textured))
     new: list[Fill] = []
     for later in (False, True):
         if later:   # the planes tested after the others: their rims are the other planes' new fills
             for f in new:
                 current[f.pixels] = f.depth_m
                 fill_normal[f.pixels] = f.normal_cam
-        for k, rs, cs, ys, xs, p_sel, d_sel, region, split in parts:
+        for k, rs, cs, ys, xs, p_sel, d_sel, region, split, textured in parts:
             if (k in second) != later:
                 continue
             nc, dc = planes_cam[k]
@@ -228,7 +247,13 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                 if _colour_step(part.astype(bool), on_rim, rgb[rs, cs].astype(np.float32), ring) \
                         > cfg.layout_max_colour_diff:
                     continue
-            accepted, keep, _ = check_fill((rays[:, p_sel] * d_sel).T, rgb_f[p_sel], views, h, w, cfg)
+            points = (rays[:, p_sel] * d_sel).T
+            if textured:
+                vertex, _ = photo_optimum_offset(points, rgb_f[p_sel], views, h, w, dc,
+                                                 max_step_m=cfg.layout_textured_max_step_m)
+                if abs(vertex) > cfg.layout_textured_max_offset:
+                    continue
+            accepted, keep, _ = check_fill(points, rgb_f[p_sel], views, h, w, cfg, per_pixel_photo=textured)
             if accepted and keep.any():
                 new.append(Fill(p_sel[keep], d_sel[keep].astype(np.float32), nc, dc, region, "layout"))
     stats["layout"] = len(new)

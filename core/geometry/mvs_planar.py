@@ -136,6 +136,16 @@ class PlanarFillConfig:
     #: shows a step where it stands on the floor; the slow shading across a real floor or ceiling does not
     #: count, being compared locally. Walls are exempt
     layout_max_colour_diff: float = 30.0
+    #: the bounding planes also fill the holes among textured pixels (edges, regions too small to be
+    #: segmented: a tiled or patterned floor, whose repeating texture the stereo finds ambiguous), each
+    #: pixel kept only where its own colour agrees with a neighbour's through the plane
+    layout_textured: bool = True
+    #: ... and only when the colours agree best within this fraction of a pixel's disparity of the plane
+    #: (photo_optimum_offset): a plane a few centimetres off still matches most pixels within photo_tol
+    layout_textured_max_offset: float = 0.5
+    #: ... where one pixel of disparity moves the plane by at most this, metres (farther, the colours
+    #: cannot tell a recessed door or window from the wall around it)
+    layout_textured_max_step_m: float = 0.10
     #: second check, against the neighbours' filled maps: a fill is dropped when more than this fraction
     #: of the neighbour depths it meets lie behind it
     max_cross_fraction: float = 0.2
@@ -457,11 +467,52 @@ def colour_gain(ref_rgb: np.ndarray, ref_depth: np.ndarray, rays: np.ndarray, vi
     return np.clip(np.median(cr[ok] / cs[ok], axis=0), 0.5, 2.0).astype(np.float32)
 
 
+def photo_error(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView], height: int,
+                width: int) -> float:
+    """Mean, over the points (N, 3) (reference camera frame, metres) some neighbour sees, of the smallest
+    mean absolute colour difference (0-255) between a point's reference colour (N, 3) and its colour in
+    a neighbour (gain applied); inf when no neighbour sees any."""
+    best = np.full(len(points_cam), np.inf)
+    for view in views:
+        u, v, _, inside = _project(points_cam, view, height, width)
+        if inside.any():
+            cs = _bilinear_rgb(view.rgb, u[inside], v[inside]) * view.gain
+            best[inside] = np.minimum(best[inside], np.abs(cs - colours_ref[inside]).mean(1))
+    seen = np.isfinite(best)
+    return float(best[seen].mean()) if seen.any() else float("inf")
+
+
+def photo_optimum_offset(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView],
+                         height: int, width: int, offset_m: float,
+                         max_step_m: float = float("inf")) -> tuple[float, float]:
+    """Where, between the plane n . X + d = 0 (d = ``offset_m``) through the points (N, 3) and the same
+    plane moved by +-step, the colours agree best with the neighbours: (the vertex of a parabola through
+    the three photo_error values, in steps (0 = at the plane; inf when the error is not convex there),
+    the step, metres). The step moves the median point by one pixel of disparity in the neighbour with
+    the longest baseline, so a plane off by a fraction of a pixel still shows which way the colours want
+    it; far away, one pixel is many centimetres and the colours cannot tell a recessed door from its wall.
+    A step over ``max_step_m`` gives (inf, step) without comparing any colours."""
+    fb = max((v.focal_baseline_px_m for v in views), default=0.0)
+    if fb <= 0 or len(points_cam) == 0 or abs(offset_m) < 1e-9:
+        return float("inf"), float("inf")
+    z_med = float(np.median(points_cam[:, 2]))
+    step = abs(offset_m) * z_med / fb  # depth scales with the offset: dz / z = dd / d, disparity = fb / z
+    if step > max_step_m:
+        return float("inf"), step
+    e = [photo_error(points_cam * ((offset_m + s * step) / offset_m), colours_ref, views, height, width)
+         for s in (-1.0, 0.0, 1.0)]
+    denom = e[0] - 2.0 * e[1] + e[2]
+    if not np.all(np.isfinite(e)) or denom <= 1e-9:
+        return float("inf"), step
+    return float(0.5 * (e[0] - e[2]) / denom), step
+
+
 def check_fill(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView], height: int,
-               width: int, cfg: PlanarFillConfig) -> tuple[bool, np.ndarray, dict]:
+               width: int, cfg: PlanarFillConfig, *, per_pixel_photo: bool = False) -> tuple[bool, np.ndarray, dict]:
     """Check filled points (N, 3) (camera frame of the reference, metres) with reference colours (N, 3)
     against the neighbour views. Returns (accepted, keep (N,) bool: pixels that hide no neighbour
-    measurement, stats)."""
+    measurement, stats). ``per_pixel_photo``: keep only the pixels that are themselves photo-consistent
+    with some neighbour (for textured pixels, where a pixel's own colour says whether the plane is right)."""
     N = len(points_cam)
     best_diff = np.full(N, np.inf)
     hides = np.zeros(N, bool)
@@ -485,7 +536,8 @@ def check_fill(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[Neig
     # a handful of measurements decides nothing (the pixels that hide one are dropped all the same)
     accepted = (n_seen >= cfg.min_checked_px and photo >= cfg.min_photo_fraction
                 and (free <= cfg.max_free_space_fraction or n_met < cfg.min_free_space_met))
-    return accepted, ~hides, {"seen": n_seen, "photo": photo, "free_space": free, "met": n_met}
+    keep = ~hides & (best_diff <= cfg.photo_tol) if per_pixel_photo else ~hides
+    return accepted, keep, {"seen": n_seen, "photo": photo, "free_space": free, "met": n_met}
 
 
 # ----------------------------------------------------------------------------------------------------------
