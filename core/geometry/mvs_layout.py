@@ -30,8 +30,8 @@ import math
 import cv2
 import numpy as np
 
-from .mvs_planar import (Fill, NeighbourView, PlanarFillConfig, _crop, _hides_little, check_fill, photo_optimum_offset,
-                         plane_depth)
+from .mvs_planar import (Fill, NeighbourView, PlanarFillConfig, _crop, _hides_little, check_fill, disparity_step_m,
+                         photo_optimum_offset, plane_depth)
 
 
 def _world_plane(fill: Fill, pose: np.ndarray) -> tuple[np.ndarray, float]:
@@ -173,7 +173,6 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
     # test, textured): the holes of uniform regions, then (cfg.layout_textured) those of the textured pixels
     parts = []
     uniform = labels.reshape(-1) > 0
-    fb_max = max((v.focal_baseline_px_m for v in views), default=0.0)
     for textured in (False, True) if cfg.layout_textured else (False,):
         holes = (~uniform if textured else uniform) & (current <= 0)
         n, comp, cstats, _ = cv2.connectedComponentsWithStats(holes.reshape(h, w).astype(np.uint8),
@@ -204,9 +203,9 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                 for sel in ([in_k & (label_px == lab) for lab in np.unique(label_px[in_k])] if split else [in_k]):
                     if sel.sum() < min_area:
                         continue
-                    if textured and abs(planes_cam[int(k)][1]) * float(np.median(dz[sel])) \
-                            > cfg.layout_textured_max_step_m * fb_max:
-                        continue  # one pixel of disparity there is more than the step (photo_optimum_offset)
+                    if textured and disparity_step_m(planes_cam[int(k)][1], float(np.median(dz[sel])), views) \
+                            > cfg.layout_textured_max_step_m:
+                        continue
                     region = int(label_px[np.flatnonzero(sel)[0]] if split else label_px[0])
                     parts.append((int(k), rs, cs, yy[sel], xx[sel], px[sel], dz[sel], region, split, textured))
     new: list[Fill] = []
@@ -249,8 +248,7 @@ def layout_fills(depth: np.ndarray, labels: np.ndarray, fills: list[Fill], rgb: 
                     continue
             points = (rays[:, p_sel] * d_sel).T
             if textured:
-                vertex, _ = photo_optimum_offset(points, rgb_f[p_sel], views, h, w, dc,
-                                                 max_step_m=cfg.layout_textured_max_step_m)
+                vertex, _ = photo_optimum_offset(points, rgb_f[p_sel], views, h, w, dc)
                 if abs(vertex) > cfg.layout_textured_max_offset:
                     continue
             accepted, keep, _ = check_fill(points, rgb_f[p_sel], views, h, w, cfg, per_pixel_photo=textured)

@@ -144,8 +144,8 @@ def sequence_line_yaws(sequence, n_frames: int, max_frames: int,
     """``horizontal_line_yaws`` of up to ``max_frames`` frames of a FrameSequence spread evenly over its
     first ``n_frames``: (yaws per frame, weights per frame). Frames are read one after the other while
     ``workers`` threads (0: one per CPU core, at most 4) find their segments (OpenCV's LSD releases the
-    GIL), so at most 2 x workers + 1 frames are held at a time; frames that fail to load are skipped here (whoever reads them for real
-    reports them). The result does not depend on ``workers``."""
+    GIL), so at most 2 x workers + 1 frames are held at a time; frames that fail to load are skipped here
+    (whoever reads them for real reports them). The result does not depend on ``workers``."""
     from collections import deque
 
     from ..errors import PlanarReconError

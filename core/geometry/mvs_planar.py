@@ -482,22 +482,26 @@ def photo_error(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[Nei
     return float(best[seen].mean()) if seen.any() else float("inf")
 
 
+def disparity_step_m(offset_m: float, depth_m: float, views: list[NeighbourView]) -> float:
+    """How far (metres) the plane n . X + d = 0 (d = ``offset_m``, reference camera frame) moves along its
+    normal for one pixel of disparity, at z-depth ``depth_m``, in the neighbour with the longest baseline
+    (inf without one): depth scales with the offset (dz / z = dd / d) and disparity = focal * baseline / z.
+    Far away, one pixel is many centimetres: colours cannot tell a recessed door from its wall there."""
+    fb = max((v.focal_baseline_px_m for v in views), default=0.0)
+    return abs(offset_m) * depth_m / fb if fb > 0 else float("inf")
+
+
 def photo_optimum_offset(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView],
-                         height: int, width: int, offset_m: float,
-                         max_step_m: float = float("inf")) -> tuple[float, float]:
+                         height: int, width: int, offset_m: float) -> tuple[float, float]:
     """Where, between the plane n . X + d = 0 (d = ``offset_m``) through the points (N, 3) and the same
     plane moved by +-step, the colours agree best with the neighbours: (the vertex of a parabola through
     the three photo_error values, in steps (0 = at the plane; inf when the error is not convex there),
-    the step, metres). The step moves the median point by one pixel of disparity in the neighbour with
-    the longest baseline, so a plane off by a fraction of a pixel still shows which way the colours want
-    it; far away, one pixel is many centimetres and the colours cannot tell a recessed door from its wall.
-    A step over ``max_step_m`` gives (inf, step) without comparing any colours."""
-    fb = max((v.focal_baseline_px_m for v in views), default=0.0)
-    if fb <= 0 or len(points_cam) == 0 or abs(offset_m) < 1e-9:
+    the step, metres). The step is disparity_step_m at the points' median depth, so a plane off by a
+    fraction of a pixel still shows which way the colours want it."""
+    if len(points_cam) == 0 or abs(offset_m) < 1e-9:
         return float("inf"), float("inf")
-    z_med = float(np.median(points_cam[:, 2]))
-    step = abs(offset_m) * z_med / fb  # depth scales with the offset: dz / z = dd / d, disparity = fb / z
-    if step > max_step_m:
+    step = disparity_step_m(offset_m, float(np.median(points_cam[:, 2])), views)
+    if not np.isfinite(step):
         return float("inf"), step
     e = [photo_error(points_cam * ((offset_m + s * step) / offset_m), colours_ref, views, height, width)
          for s in (-1.0, 0.0, 1.0)]
@@ -508,7 +512,8 @@ def photo_optimum_offset(points_cam: np.ndarray, colours_ref: np.ndarray, views:
 
 
 def check_fill(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView], height: int,
-               width: int, cfg: PlanarFillConfig, *, per_pixel_photo: bool = False) -> tuple[bool, np.ndarray, dict]:
+               width: int, cfg: PlanarFillConfig, *,
+               per_pixel_photo: bool = False) -> tuple[bool, np.ndarray, dict]:
     """Check filled points (N, 3) (camera frame of the reference, metres) with reference colours (N, 3)
     against the neighbour views. Returns (accepted, keep (N,) bool: pixels that hide no neighbour
     measurement, stats). ``per_pixel_photo``: keep only the pixels that are themselves photo-consistent
