@@ -467,6 +467,17 @@ def colour_gain(ref_rgb: np.ndarray, ref_depth: np.ndarray, rays: np.ndarray, vi
     return np.clip(np.median(cr[ok] / cs[ok], axis=0), 0.5, 2.0).astype(np.float32)
 
 
+def _colour_diff(points_cam: np.ndarray, colours_ref: np.ndarray, view: NeighbourView, height: int, width: int):
+    """Points (N, 3) (reference camera frame, metres) in one neighbour: (u, v, z, inside, the mean absolute
+    colour difference (0-255) between the reference colours (N, 3) and the neighbour's (gain applied) of
+    the points inside, or None when none is)."""
+    u, v, z, inside = _project(points_cam, view, height, width)
+    if not inside.any():
+        return u, v, z, inside, None
+    cs = _bilinear_rgb(view.rgb, u[inside], v[inside]) * view.gain
+    return u, v, z, inside, np.abs(cs - colours_ref[inside]).mean(1)
+
+
 def photo_error(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[NeighbourView], height: int,
                 width: int) -> float:
     """Mean, over the points (N, 3) (reference camera frame, metres) some neighbour sees, of the smallest
@@ -474,10 +485,9 @@ def photo_error(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[Nei
     a neighbour (gain applied); inf when no neighbour sees any."""
     best = np.full(len(points_cam), np.inf)
     for view in views:
-        u, v, _, inside = _project(points_cam, view, height, width)
-        if inside.any():
-            cs = _bilinear_rgb(view.rgb, u[inside], v[inside]) * view.gain
-            best[inside] = np.minimum(best[inside], np.abs(cs - colours_ref[inside]).mean(1))
+        *_, inside, diff = _colour_diff(points_cam, colours_ref, view, height, width)
+        if diff is not None:
+            best[inside] = np.minimum(best[inside], diff)
     seen = np.isfinite(best)
     return float(best[seen].mean()) if seen.any() else float("inf")
 
@@ -523,11 +533,9 @@ def check_fill(points_cam: np.ndarray, colours_ref: np.ndarray, views: list[Neig
     hides = np.zeros(N, bool)
     n_behind = n_met = 0
     for view in views:
-        u, v, z, inside = _project(points_cam, view, height, width)
-        if not inside.any():
+        u, v, z, inside, diff = _colour_diff(points_cam, colours_ref, view, height, width)
+        if diff is None:
             continue
-        cs = _bilinear_rgb(view.rgb, u[inside], v[inside]) * view.gain
-        diff = np.abs(cs - colours_ref[inside]).mean(1)
         best_diff[inside] = np.minimum(best_diff[inside], diff)
         met, behind = _hidden_measurements(u[inside], v[inside], z[inside], view, height, width, cfg)
         n_met += int(met.sum())
