@@ -681,6 +681,31 @@ def test_layout_floor_takes_the_floor_part_of_a_hole_and_not_the_wall_on_it():
     assert not np.any(filled_rows < 40)                              # and none of the wall
 
 
+def test_sweep_costs_stay_finite_where_a_neighbour_is_saturated():
+    """A neighbour whose right three quarters are blown out (255 everywhere, a window or a lamp) and a
+    textured reference: every hypothesis gets a finite cost. Flat windows' variance rounds slightly
+    negative; before the clamp 5135 of the 76800 costs here were NaN (and a NaN wins the argmin, so
+    those pixels were lost whatever their true match)."""
+    H, W = 60, 80
+    rng = np.random.default_rng(1)
+    ref = torch.from_numpy((rng.random((H, W)) * 255).astype(np.float32))
+    src = np.full((H, W), 255.0, np.float32)
+    src[:, :20] = rng.random((H, 20)) * 255
+    src = torch.from_numpy(src)[None, None].repeat(2, 1, 1, 1)
+    K = torch.tensor([[60.0, 0, 40], [0, 60, 30], [0, 0, 1]])
+    rays = sweep.pixel_rays(K, H, W)
+    terms = []
+    for v in range(2):
+        src_from_ref = torch.eye(4)
+        src_from_ref[0, 3] = 0.1 * (v + 1)
+        terms.append(sweep.projection_terms(K, src_from_ref, rays))
+    a, b = torch.stack([x for x, _ in terms]), torch.stack([y for _, y in terms])
+    costs = sweep.sweep_costs(ref, src, a, b, torch.linspace(0.5, 3, 16)[:, None], None, window_px=5,
+                              best_k=1, chunk=2)
+    assert torch.isfinite(costs).all()
+    assert float(costs.min()) >= 0.0 and float(costs.max()) <= 2.0
+
+
 def _checker_floor_views(baseline_m=0.9):
     """A 160x120 keyframe 1.5 m above a checkered floor (0.25 m squares of two colours), looking level
     along +y, with a striped panel (0.8 x 0.9 m) standing 2.5 m ahead; and one neighbour `baseline_m` to

@@ -115,7 +115,9 @@ def sweep_costs(ref_gray: torch.Tensor, src_stack: torch.Tensor, proj_a: torch.T
         S = F.grid_sample(src_stack, g.reshape(V, c * H, W, 2), mode="bilinear", padding_mode="zeros",
                           align_corners=False).reshape(V, c, H, W)
         mu_s = box_mean(S, window_px)
-        var_s = torch.addcmul(box_mean(S * S, window_px), mu_s, mu_s, value=-1.0)
+        # rounding leaves a flat window's variance slightly negative (a saturated patch: 255 everywhere),
+        # and with a textured reference window var_s * var_r + 1 < 0 gave NaN, which wins the argmin
+        var_s = torch.addcmul(box_mean(S * S, window_px), mu_s, mu_s, value=-1.0).clamp_min_(0.0)
         cov = torch.addcmul(box_mean(S * ref_gray, window_px), mu_s, mu_r, value=-1.0)
         # |zncc| < 1 up to rounding; the +1 (grey levels squared) keeps flat windows at zncc 0
         zncc = cov.mul_(var_s.mul_(var_r).add_(1.0).rsqrt_())
