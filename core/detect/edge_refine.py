@@ -204,6 +204,11 @@ def _plateau_centre(x: np.ndarray, y: np.ndarray, k: int, share: float) -> float
     return 0.5 * float(x[a] + x[b])
 
 
+def _is_wall(plane: FragmentPlane, config: EdgeRefineConfig) -> bool:
+    """A plane the edge refinement moves: near vertical, with enough points."""
+    return abs(float(plane.normal[2])) <= config.max_wall_abs_nz and len(plane.points) >= config.min_points
+
+
 def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: float | None,
                 views: list[GrayViews], config: EdgeRefineConfig) -> tuple[FragmentPlane, EdgeRefinement]:
     """One wall moved along its normal to its strongest edges with the floor and the ceiling at the
@@ -218,7 +223,7 @@ def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: floa
     d = float(plane.offset)
     pts = np.asarray(plane.points, np.float64)
     kept = EdgeRefinement(0.0)
-    if abs(n[2]) > config.max_wall_abs_nz or len(pts) < config.min_points or len(views[0].images) < 1:
+    if not _is_wall(plane, config) or len(views[0].images) < 1:
         return plane, kept
     shifts = np.arange(-config.search_m, config.search_m + 1e-9, config.step_m)
     found = _wall_curves(views, n, d, pts, [(floor_z_m, 1.0), (ceiling_z_m, -1.0)], shifts, config)
@@ -246,10 +251,6 @@ def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: floa
     report.shift_m = shift
     moved = replace(plane, offset=d + shift, points=(pts - shift * n).astype(np.float32))
     return moved, report
-
-
-def _is_wall(plane: FragmentPlane, config: EdgeRefineConfig) -> bool:
-    return abs(float(plane.normal[2])) <= config.max_wall_abs_nz and len(plane.points) >= config.min_points
 
 
 def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views: list[GrayViews],

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
@@ -146,8 +147,6 @@ def sequence_line_yaws(sequence, n_frames: int, max_frames: int,
     ``workers`` threads (0: one per CPU core, at most 4) find their segments (OpenCV's LSD releases the
     GIL), so at most 2 x workers + 1 frames are held at a time; frames that fail to load are skipped here
     (whoever reads them for real reports them). The result does not depend on ``workers``."""
-    from collections import deque
-
     from ..errors import PlanarReconError
 
     yaws, weights = [], []
