@@ -292,8 +292,9 @@ class ReconConfig:
     geometry: str = "auto"
     #: cpu | cuda
     device: str = "cpu"
-    #: auto | motion | all: which frames become keyframes (core/geometry/keyframes.py); auto = every photo of
-    #: a set of still photos (COLMAP, transforms.json), the motion rule below for videos
+    #: auto | motion | all | photos: which frames become keyframes (core/geometry/keyframes.py); photos = every
+    #: frame, as a set of still photos (mvs: stereo partners from the whole set); auto = photos for a set of
+    #: still photos (COLMAP, transforms.json), the motion rule below for videos
     keyframe_mode: str = "auto"
     #: a frame becomes a keyframe after moving this far from the last one, metres
     keyframe_translation_m: float = 0.1

@@ -8,8 +8,10 @@
 Per fragment (``config.fragment_keyframes`` consecutive keyframes; the tail one is shorter):
   geometry  the backend's sparse TSDF volume (depth: fuse the depth maps; mvs: plane-sweep
             depth from the RGB keyframes, a keyframe without a partner among them also matched
-            against the previous fragment's last three, then fuse at <= 640 px), clipped to the
-            fragment box, and the surface points on its zero crossing (core.geometry)
+            against the previous fragment's last three, then fuse at <= 640 px; on a set of still
+            photos every photo's depth is computed once, before the first fragment, with partners
+            from the whole set), clipped to the fragment box, and the surface points on its zero
+            crossing (core.geometry)
   detect    plane instances of the fragment (core.detect.planes.detect_fragment_planes)
   track     matching and fusion into the global plane map (core.track.plane_map.PlaneMap)
 Frames are streamed: poses decide keyframes (every photo of a set of still photos), and only
@@ -31,7 +33,7 @@ import numpy as np
 from .config import ReconConfig
 from .errors import InputError, PlanarReconError
 from .geometry.fragments import FragmentBounds, fragment_bounds
-from .geometry.keyframes import KeyframeSelector, sequence_keyframe_thresholds
+from .geometry.keyframes import KeyframeSelector, is_photo_set_mode, select_keyframes, sequence_keyframe_thresholds
 from .geometry.mvs_lines import sequence_wall_yaw_deg as room_wall_yaw_deg
 from .geometry.surface import surface_points
 from .geometry.tsdf import DepthView, SparseVolume, integrate_tsdf
@@ -41,6 +43,8 @@ from .planes import Plane
 logger = logging.getLogger(__name__)
 
 GEOMETRY_BACKENDS = ("depth", "mvs", "neural", "auto")
+#: mvs on a set of still photos: partners farther than this score less (core.geometry.mvs.MvsConfig)
+PHOTO_SET_MAX_BASELINE_M = 0.8
 #: stages timed per fragment, milliseconds
 STAGES = ("load", "geometry", "detect", "track")
 
@@ -157,26 +161,73 @@ def _mvs_views(frames: list[Frame], device: str, max_depth_m: float,
     next fragment's stereo (``previous`` are the ones this fragment was lent; ``sweep_threads``: see
     ReconConfig)."""
     try:
-        from .geometry.mvs import MvsConfig, StereoView, estimate_depth_maps
+        from .geometry.mvs import StereoView, estimate_depth_maps
     except ImportError as exc:
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
-    from .io.scannet import scale_intrinsics
 
-    # the stereo works at 160 px; its depth maps come back at most 640 px wide for the TSDF (a 4K or
-    # 12 MP photo costs what a 640 px one does, and the 4 cm voxels need no more)
-    config = MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes, output_width_px=640,
-                       sweep_workers=max(0, int(sweep_threads or 0)))
+    config = _mvs_config(room_wall_yaw_deg, room_planes, sweep_threads)
     depths = estimate_depth_maps([f.color for f in frames], [f.K_color for f in frames], [f.pose for f in frames],
                                  device=device, max_depth_m=max_depth_m, config=config, previous=previous)
-    views = []
-    for d, f in zip(depths, frames):
-        h, w = f.color.shape[:2]
-        K = scale_intrinsics(np.asarray(f.K_color, np.float64), (w, h), (d.shape[1], d.shape[0]))
-        views.append(DepthView(np.asarray(d, np.float32), K, f.pose))
+    views = [_depth_view(d, f.color.shape, f.K_color, f.pose) for d, f in zip(depths, frames)]
     keep = max(0, int(config.previous_keyframes))
     lend = [StereoView(f.color, np.asarray(f.K_color, np.float64), np.asarray(f.pose, np.float64), v.depth_m)
             for f, v in list(zip(frames, views))[len(frames) - keep:]] if keep else []
     return views, lend
+
+
+def _mvs_config(room_wall_yaw_deg: float | None, room_planes: tuple, sweep_threads: int | None):
+    from .geometry.mvs import MvsConfig
+
+    # the stereo works at 160 px; its depth maps come back at most 640 px wide for the TSDF (a 4K or
+    # 12 MP photo costs what a 640 px one does, and the 4 cm voxels need no more)
+    return MvsConfig(room_wall_yaw_deg=room_wall_yaw_deg, room_planes=room_planes, output_width_px=640,
+                     sweep_workers=max(0, int(sweep_threads or 0)))
+
+
+def _depth_view(depth_m: np.ndarray, color_shape: tuple, K_color: np.ndarray, pose: np.ndarray) -> DepthView:
+    """A stereo depth map as a DepthView: the colour's intrinsics scaled to the depth map's size."""
+    from .io.scannet import scale_intrinsics
+
+    h, w = color_shape[:2]
+    K = scale_intrinsics(np.asarray(K_color, np.float64), (w, h), (depth_m.shape[1], depth_m.shape[0]))
+    return DepthView(np.asarray(depth_m, np.float32), K, pose)
+
+
+def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str, max_depth_m: float,
+                     room_wall_yaw_deg: float | None, sweep_threads: int | None) -> dict[int, DepthView]:
+    """mvs on a set of still photos: plane-sweep depth of every photo, {frame index: DepthView}.
+
+    A set of photos is not a stream: each photo's stereo partners are chosen from the whole set (by
+    view overlap and baseline, core.geometry.mvs.select_neighbours), so photos taken turning on one
+    spot, which have millimetres of baseline among themselves, match the photos taken from the other
+    spots. The photos are loaded at most 640 px wide (the stereo's 160 px and its 640 px output need no
+    more; a 12 MP set would not fit in memory); the depth maps then feed the fragments' volumes."""
+    try:
+        from .geometry.mvs import estimate_depth_maps
+    except ImportError as exc:
+        raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
+    import cv2
+
+    from .io.scannet import scale_intrinsics
+
+    colors, Ks, poses, shapes, Ks_full = [], [], [], [], []
+    for i in keyframes:
+        f = sequence.frame(i)
+        h, w = f.color.shape[:2]
+        color, K = f.color, np.asarray(f.K_color, np.float64)
+        if w > 640:
+            size = (640, max(8, int(round(h * 640 / w))))
+            color = cv2.resize(f.color, size, interpolation=cv2.INTER_AREA)
+            K = scale_intrinsics(K, (w, h), size)
+        colors.append(color)
+        Ks.append(K)
+        poses.append(np.asarray(f.pose, np.float64))
+        shapes.append(f.color.shape)
+        Ks_full.append(f.K_color)
+    config = _mvs_config(room_wall_yaw_deg, (), sweep_threads)
+    config.max_baseline_m = PHOTO_SET_MAX_BASELINE_M
+    depths = estimate_depth_maps(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config)
+    return {i: _depth_view(d, shape, K, T) for i, d, shape, K, T in zip(keyframes, depths, shapes, Ks_full, poses)}
 
 
 def _photo_refined(planes: list, frames: list[Frame], config: Any, edge_config: Any = None) -> list:
@@ -270,6 +321,10 @@ class Reconstructor:
         self.keyframe_rule = ""
         #: mvs: the previous fragment's last keyframes with their depth, stereo neighbours of the next fragment
         self._lent_views: list = []
+        #: True when the sequence is taken as a set of still photos (keyframe mode photos, or auto on still photos)
+        self.photo_set = False
+        #: mvs on a photo set: every photo's depth, from partners in the whole set ({frame index: DepthView})
+        self._photo_views: dict[int, DepthView] | None = None
         self.warnings: list[str] = []
         self.stage_ms = {s: 0.0 for s in STAGES}
         #: per fragment: keyframes, milliseconds per stage and in total, map size after it
@@ -360,7 +415,8 @@ class Reconstructor:
                                                                    cfg.keyframe_translation_m, cfg.keyframe_rotation_deg)
         selector = KeyframeSelector(translation_m, rotation_deg)
         if (translation_m, rotation_deg) == (0.0, 0.0):
-            self.keyframe_rule = "every photo" if getattr(sequence, "still_photos", False) else "every frame"
+            self.keyframe_rule = "every photo" if is_photo_set_mode(cfg.keyframe_mode, getattr(
+                sequence, "still_photos", False)) else "every frame"
         else:
             self.keyframe_rule = f"moved {translation_m:g} m or turned {rotation_deg:g} deg"
         logger.info("keyframes: %s", self.keyframe_rule)
@@ -371,6 +427,17 @@ class Reconstructor:
             self.stage_ms["geometry"] += 1000.0 * (time.perf_counter() - t0)
             logger.info("room wall direction: %s", "unclear" if self.room_wall_yaw_deg is None
                         else f"{self.room_wall_yaw_deg:.1f} deg")
+        self.photo_set = is_photo_set_mode(cfg.keyframe_mode, getattr(sequence, "still_photos", False))
+        if self.backend == "mvs" and self.photo_set:
+            if cancel is not None and cancel():
+                self._cancel(0)
+                return
+            keys = select_keyframes(poses[:n], translation_m, rotation_deg)
+            logger.info("stereo of the %d photos, partners from the whole set", len(keys))
+            t0 = time.perf_counter()
+            self._photo_views = _photo_set_views(sequence, keys, self.device, cfg.resolved_max_depth_m("mvs"),
+                                                 self.room_wall_yaw_deg, cfg.sweep_threads)
+            self.stage_ms["geometry"] += 1000.0 * (time.perf_counter() - t0)
         pending: list[Frame] = []
         pending_idx: list[int] = []
         load_ms = 0.0
@@ -452,6 +519,8 @@ class Reconstructor:
             neural_planes, points, normals, weights, bounds = self._neural_fragment(frames, max_depth, timings)
         elif self.backend == "depth":
             views = _depth_views(frames)
+        elif self._photo_views is not None:
+            views = [self._photo_views[i] for i in frame_indices if i in self._photo_views]
         else:
             views, self._lent_views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg,
                                                  self._room_planes(), self._lent_views,

@@ -60,7 +60,7 @@ def load_engine() -> SimpleNamespace:
 
 def sequence_keyframes(sequence, mode: str, translation_m: float, rotation_deg: float) -> list[int]:
     """The engine's keyframe rule (core.geometry.keyframes) on a sequence: the keyframe ``mode``
-    (auto | motion | all) with the motion rule's thresholds (metres, degrees)."""
+    (auto | motion | all | photos) with the motion rule's thresholds (metres, degrees)."""
     _prepare_path()
     try:
         from ..core.geometry.keyframes import select_keyframes, sequence_keyframe_thresholds

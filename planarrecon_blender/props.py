@@ -25,6 +25,8 @@ KEYFRAME_MODE_ITEMS = (
     ("AUTO", "Auto", "Every photo of a set of still photos (COLMAP, transforms.json), the motion rule for videos"),
     ("MOTION", "Motion", "A keyframe after the camera moved the keyframe distance or turned the keyframe angle"),
     ("ALL", "All Frames", "Every frame is a keyframe"),
+    ("PHOTOS", "Photo Set", "Every frame is a keyframe, taken as a set of still photos: RGB-only stereo picks "
+     "its partners from the whole set"),
 )
 DEVICE_ITEMS = (
     ("CPU", "CPU", "Run the engine on the CPU"),

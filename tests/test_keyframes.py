@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from planarrecon_blender.core.geometry.fragments import fragment_bounds, frustum_points_world
-from planarrecon_blender.core.geometry.keyframes import (KeyframeSelector, group_fragments, keyframe_thresholds,
-                                                          optical_axis_angle_deg, select_keyframes)
+from planarrecon_blender.core.geometry.keyframes import (KeyframeSelector, group_fragments, is_photo_set_mode,
+                                                         keyframe_thresholds, optical_axis_angle_deg,
+                                                         select_keyframes)
 
 
 def pose(t=(0, 0, 0), yaw_deg=0.0, roll_deg=0.0):
@@ -71,6 +72,10 @@ def test_keyframe_modes():
     assert keyframe_thresholds("auto", 0.1, 15.0, still_photos=True) == (0.0, 0.0)
     assert keyframe_thresholds("motion", 0.2, 10.0, still_photos=True) == (0.2, 10.0)
     assert keyframe_thresholds("all", 0.1, 15.0, still_photos=False) == (0.0, 0.0)
+    assert keyframe_thresholds("photos", 0.1, 15.0, still_photos=False) == (0.0, 0.0)
+    # a photo set (stereo partners from the whole set): "photos", or "auto" on what a reader marked still photos
+    assert [is_photo_set_mode(m, False) for m in ("auto", "motion", "all", "photos")] == [False, False, False, True]
+    assert [is_photo_set_mode(m, True) for m in ("auto", "motion", "all", "photos")] == [True, False, False, True]
     with pytest.raises(ValueError, match="keyframe mode"):
         keyframe_thresholds("every", 0.1, 15.0, still_photos=False)
     # the (0, 0) rule keeps every frame that moved or turned at all, and drops exact repeats

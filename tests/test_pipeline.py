@@ -588,3 +588,44 @@ def test_room_planes_are_the_maps_walls_floors_and_ceilings():
     rec = Reconstructor(ReconConfig(), plane_map=Map())
     rec.plane_map = Map()      # what run() does with the plane_map argument
     assert [round(d, 3) for _, d in rec._room_planes()] == [-0.1, -0.3, -0.5]
+
+
+def _two_spot_photo_set(width: int, height: int) -> MemorySequence:
+    """Six photos of one wall: three turning on one spot, then three turning on another 0.8 m away."""
+    targets = [np.array([x, 3.0, 0.9]) for x in (1.3, 2.0, 2.7)]
+    poses = [look_at(np.array([1.4, 0.8, 1.4]), t) for t in targets] + \
+            [look_at(np.array([2.2, 0.8, 1.4]), t) for t in targets]
+    return MemorySequence(room_scene(seed=0, size=ROOM), np.stack(poses), width, height, with_depth=False)
+
+
+def test_a_photo_set_takes_its_stereo_partners_from_the_whole_set():
+    """Photos taken turning on a spot have no baseline among themselves. As a photo set (keyframe mode
+    'photos', or 'auto' on a COLMAP model or transforms.json) every photo matches photos of the other
+    spot; as plain frames ('all') the first fragment, one spot, gets no depth."""
+    seq = _two_spot_photo_set(160, 120)
+    points = {}
+    for mode in ("all", "photos"):
+        rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode=mode))
+        points[mode] = [u.n_surface_points for u in rec.run(seq)]
+        assert rec.keyframe_indices == list(range(6)) and rec.photo_set == (mode == "photos")
+    assert points["all"][0] == 0 and min(points["photos"]) > 500, points
+    seq.still_photos = True  # what the COLMAP and transforms.json readers set for up to 200 images
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3))
+    assert min(u.n_surface_points for u in rec.run(seq)) > 500 and rec.photo_set
+
+
+def test_photo_set_depth_is_accurate_and_fused_at_640_px():
+    from planarrecon_blender.core import pipeline
+    from tests.scenes import render
+
+    seq = _two_spot_photo_set(1280, 960)
+    views = pipeline._photo_set_views(seq, list(range(6)), "cpu", 5.0, None, None)
+    assert sorted(views) == list(range(6))
+    for i, v in views.items():
+        assert v.depth_m.shape == (480, 640) and np.allclose(v.K, np.diag([0.5, 0.5, 1.0]) @ seq.K)
+        _, gt, _ = render(seq.quads, v.K, seq.poses[i], 640, 480)
+        ok = v.depth_m > 0
+        rel = np.abs(v.depth_m[ok] - gt[ok]) / gt[ok]
+        # measured: 42-89 % valid, median error 0.17-0.24 %, 98.2-99.9 % within 5 %
+        assert ok.mean() > 0.3 and np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.95, \
+            (i, ok.mean(), np.median(rel), np.mean(rel < 0.05))

@@ -30,7 +30,7 @@ from planarrecon_blender.core.synth.layout import generate_layout
 from planarrecon_blender.core.synth.noise import DepthNoiseModel, add_depth_noise
 from planarrecon_blender.core.synth.raycast import RaycastScene, raycast
 from planarrecon_blender.core.synth.scene_mesh import build_scene_mesh
-from planarrecon_blender.core.synth.trajectory import camera_clearances, generate_trajectory
+from planarrecon_blender.core.synth.trajectory import camera_clearances, generate_photo_trajectory, generate_trajectory
 
 HAVE_BPY = importlib.util.find_spec("bpy") is not None
 LAYOUT_SEEDS = (0, 1, 2, 3, 7)
@@ -208,6 +208,27 @@ def test_trajectory_is_smooth_handheld_and_clear_of_everything(layouts):
         assert angle.max() < 10.0, (seed, angle.max())
         # small roll: the camera x axis stays nearly horizontal
         assert np.degrees(np.arcsin(np.abs(R[:, 2, 0]))).max() < 6.0
+
+
+def test_photo_trajectory_turns_on_a_few_spots_and_stays_clear(layouts):
+    for seed, L in layouts.items():
+        P = generate_photo_trajectory(L, 36, seed)
+        assert P.shape == (36, 4, 4) and all(_rigid(T) for T in P)
+        assert np.array_equal(P, generate_photo_trajectory(L, 36, seed))
+        assert not np.allclose(P, generate_photo_trajectory(L, 36, seed + 100))
+        wall_d, obj_d = camera_clearances(L, P)
+        assert wall_d.min() > 0.45 and obj_d.min() > 0.3, (seed, wall_d.min(), obj_d.min())
+        z = P[:, 2, 3]
+        assert z.min() >= 1.2 - 0.01 and z.max() <= 1.7 + 0.01
+        # photos turning on spots (decimetres apart at most), spots 0.8-2 m apart, photos on the way
+        steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+        assert np.mean(steps < 0.35) > 0.6 and steps.max() < 2.5 and np.ptp(P[:, :2, 3], axis=0).max() > 0.8, \
+            (seed, np.round(steps, 2))
+        # on a spot the camera turns (or tilts up / down at one heading): 15-65 degrees between photos
+        fwd = P[:, :3, 2]
+        angle = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", fwd[:-1], fwd[1:]), -1, 1)))
+        assert np.median(angle[steps < 0.35]) > 15.0, (seed, np.round(angle, 1))
+        assert np.degrees(np.arcsin(np.abs(P[:, 2, 0]))).max() < 6.0  # small roll
 
 
 # --------------------------------------------------------------------------- ray casting (pure numpy)

@@ -49,14 +49,17 @@ def run_measured(cmd: list[str], log_path: Path) -> tuple[int, float, float]:
     return code, wall, usage.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
 
 
-def ensure_scene(scenes_dir: Path, seed: int, frames: int, size: str, log_dir: Path, engine: str = "cycles") -> Path:
-    """Generate synth scene ``seed`` (colour by ``engine``) unless it is already there."""
-    suffix = "" if engine == "cycles" else f"_{engine}"
+def ensure_scene(scenes_dir: Path, seed: int, frames: int, size: str, log_dir: Path, engine: str = "cycles",
+                 trajectory: str = "walk") -> Path:
+    """Generate synth scene ``seed`` (colour by ``engine``, camera path ``trajectory``: walk | photos)
+    unless it is already there."""
+    suffix = ("" if engine == "cycles" else f"_{engine}") + ("" if trajectory == "walk" else f"_{trajectory}")
     scene = scenes_dir / f"seed{seed:04d}_{frames}f_{size}{suffix}"
     if (scene / "gt" / "mesh.ply").exists():
         return scene
     code, wall, _ = run_measured(CLI + ["synth", "--seed", str(seed), "--out", str(scene), "--frames", str(frames),
-                                        "--size", size, "--engine", engine], log_dir / f"synth_{seed}.log")
+                                        "--size", size, "--engine", engine, "--trajectory", trajectory],
+                                 log_dir / f"synth_{seed}.log")
     if code != 0:
         raise PlanarReconError(f"synth of seed {seed} failed (log: {log_dir / f'synth_{seed}.log'})")
     print(f"  generated {scene.name} in {wall:.0f} s", flush=True)

@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", default="640x480", help="synth image size WxH")
     parser.add_argument("--synth-engine", default="cycles", choices=["cycles", "workbench", "preview"],
                         help="colour renderer of the generated scenes (depth and GT are exact with every engine)")
+    parser.add_argument("--trajectory", default="walk", choices=["walk", "photos"],
+                        help="the synth scenes' camera path: walk (a video, default) or photos (a set of still "
+                             "photos, reconstructed with --keyframes photos)")
     parser.add_argument("--backends", default="depth,mvs", help="comma-separated backends to run")
     parser.add_argument("--ablations", action="store_true",
                         help="with the neural backend, also the paper's ablation rows (without the plane branch, "
@@ -51,9 +54,11 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for seed in seeds:
         print(f"scene seed {seed}", flush=True)
-        scene = runner.ensure_scene(scenes_dir, seed, args.frames, args.size, work, args.synth_engine)
+        scene = runner.ensure_scene(scenes_dir, seed, args.frames, args.size, work, args.synth_engine,
+                                    args.trajectory)
+        photo_args = ["--keyframes", "photos"] if args.trajectory == "photos" else []
         for backend in backends:
-            row = runner.reconstruct_row(scene, work, backend, args.device, [])
+            row = runner.reconstruct_row(scene, work, backend, args.device, photo_args)
             rows.append(row)
             print(f"  {backend}: {row.metrics or row.note}", flush=True)
             if backend == "depth" and row.metrics and not args.no_peers:
@@ -62,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                     print(f"  {peer.method}: {peer.metrics}", flush=True)
             if backend == "neural" and args.ablations:
                 for label, extra in runner.NEURAL_ABLATIONS.items():
-                    rows.append(runner.reconstruct_row(scene, work, "neural", args.device, extra, label))
+                    rows.append(runner.reconstruct_row(scene, work, "neural", args.device, extra + photo_args, label))
                     print(f"  {label}: {rows[-1].metrics or rows[-1].note}", flush=True)
     table = runner.median_table(rows) if rows else ""
     long_rows = []

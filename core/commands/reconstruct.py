@@ -26,10 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--voxel-size", type=float, default=None, metavar="M", help="finest voxel size, metres (0.04)")
     parser.add_argument("--max-depth", type=float, default=None, metavar="M",
                         help="depth range of the fragment volume, metres (default 5.0 with depth, 6.0 for mvs, 3.0 for neural)")
-    parser.add_argument("--keyframes", default="auto", choices=["auto", "motion", "all"],
+    parser.add_argument("--keyframes", default="auto", choices=["auto", "motion", "all", "photos"],
                         help="which frames become keyframes: motion = after moving --keyframe-translation or turning "
-                             "--keyframe-rotation; all = every frame; auto (default) = every photo of a set of still "
-                             "photos (a COLMAP model or transforms.json of up to 200 images), else motion")
+                             "--keyframe-rotation; all = every frame; photos = every frame, taken as a set of still "
+                             "photos (mvs: stereo partners from the whole set); auto (default) = photos for a COLMAP "
+                             "model or transforms.json of up to 200 images, else motion")
     parser.add_argument("--keyframe-translation", type=float, default=None, metavar="M",
                         help="keyframe after moving this far, metres (0.1)")
     parser.add_argument("--keyframe-rotation", type=float, default=None, metavar="DEG",

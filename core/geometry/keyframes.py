@@ -69,19 +69,26 @@ class KeyframeSelector:
         return is_key
 
 
-KEYFRAME_MODES = ("auto", "motion", "all")
+KEYFRAME_MODES = ("auto", "motion", "all", "photos")
+
+
+def is_photo_set_mode(mode: str, still_photos: bool) -> bool:
+    """True when the keyframe ``mode`` treats the sequence as a set of still photos: "photos", or "auto"
+    on a sequence its reader marked ``still_photos``. A photo set's stereo partners come from the whole
+    set (core.pipeline), a video's from its own fragment."""
+    if mode not in KEYFRAME_MODES:
+        raise ValueError(f"keyframe mode must be one of {', '.join(KEYFRAME_MODES)}, got {mode!r}")
+    return mode == "photos" or (mode == "auto" and bool(still_photos))
 
 
 def keyframe_thresholds(mode: str, translation_m: float, rotation_deg: float,
                         still_photos: bool) -> tuple[float, float]:
     """(translation_m, rotation_deg) of the rule the keyframe ``mode`` picks for a sequence.
 
-    "all" (and "auto" on still photos) gives (0, 0): every frame whose camera moved or turned at
-    all, so only exact repeats of the last keyframe's pose are left out.
+    "all" and photo sets ("photos", or "auto" on still photos) give (0, 0): every frame whose camera
+    moved or turned at all, so only exact repeats of the last keyframe's pose are left out.
     """
-    if mode not in KEYFRAME_MODES:
-        raise ValueError(f"keyframe mode must be one of {', '.join(KEYFRAME_MODES)}, got {mode!r}")
-    if mode == "all" or (mode == "auto" and still_photos):
+    if mode == "all" or is_photo_set_mode(mode, still_photos):
         return 0.0, 0.0
     return float(translation_m), float(rotation_deg)
 

@@ -63,6 +63,10 @@ class MvsConfig:
     min_baseline_m: float = 0.04
     #: baselines up to this distance are preferred (longer is more precise), metres
     target_baseline_m: float = 0.25
+    #: baselines longer than this score less, in proportion (a wide baseline's disparity steps between
+    #: hypotheses span several pixels and its views differ more), metres; None = no such limit. Within
+    #: a video's fragment the keyframes lie close together; a set of photos spans the whole room
+    max_baseline_m: float | None = None
     #: largest angle between the optical axes of reference and neighbour, degrees
     max_view_angle_deg: float = 40.0
     #: a neighbour must see at least this fraction of the reference's view (sampled at 1 m and 2/3 max depth)
@@ -234,7 +238,8 @@ def select_neighbours(Ks: list[np.ndarray], poses: list[np.ndarray], image_size_
                       max_depth_m: float, config: MvsConfig) -> list[list[int]]:
     """For each keyframe, up to config.max_neighbours other keyframes with baseline and view overlap.
 
-    Score = overlap fraction * min(baseline / target_baseline_m, 1), best first."""
+    Score = overlap fraction * min(baseline / target_baseline_m, 1) (* min(max_baseline_m / baseline, 1)),
+    best first."""
     n = len(poses)
     H, W = image_size_hw
     ok_pose = [bool(np.all(np.isfinite(T))) for T in poses]
@@ -265,7 +270,10 @@ def select_neighbours(Ks: list[np.ndarray], poses: list[np.ndarray], image_size_
             overlap = float(inside.mean())
             if overlap < config.min_view_overlap:
                 continue
-            cands.append((overlap * min(baseline / config.target_baseline_m, 1.0), s))
+            score = overlap * min(baseline / config.target_baseline_m, 1.0)
+            if config.max_baseline_m is not None:
+                score *= min(config.max_baseline_m / baseline, 1.0)
+            cands.append((score, s))
         cands.sort(key=lambda t: -t[0])
         out.append([s for _, s in cands[: config.max_neighbours]])
     return out

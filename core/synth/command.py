@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
     parser.add_argument("--jpeg-quality", type=int, default=92, help="JPEG quality of color/N.jpg (default 92)")
     parser.add_argument("--threads", type=int, default=0, help="render threads (default 0: all cores)")
+    parser.add_argument("--trajectory", choices=("walk", "photos"), default="walk",
+                        help="walk (default): a handheld video's frames; photos: a set of still photos taken "
+                             "from a few spots, turning on each")
     parser.add_argument("--overwrite", action="store_true", help="replace a scene already in --out")
 
 
@@ -66,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         room_kind=args.room, depth_noise=args.depth_noise, rgb_noise=args.rgb_noise, motion_blur=args.motion_blur,
         samples=args.samples, denoise=not args.no_denoise, engine=args.engine, jpeg_quality=args.jpeg_quality,
         threads=args.threads, overwrite=args.overwrite, depth_model=DepthNoiseModel(max_depth_m=args.max_depth),
+        trajectory=args.trajectory,
     )
     t0 = time.perf_counter()
     print(f"planarrecon synth: seed {args.seed}, {args.frames} frames at {args.size[0]}x{args.size[1]} -> {args.out}")

@@ -23,9 +23,10 @@ from .layout import RoomLayout, generate_layout
 from .noise import DepthNoiseModel, add_depth_noise, add_rgb_noise
 from .raycast import RaycastScene, pixel_rays, raycast
 from .scene_mesh import build_scene_mesh
-from .trajectory import generate_trajectory
+from .trajectory import generate_photo_trajectory, generate_trajectory
 
 ENGINES = ("cycles", "workbench", "preview")
+TRAJECTORIES = ("walk", "photos")
 OUTPUT_DIRS = ("color", "depth", "pose", "intrinsic", "gt")
 
 
@@ -36,6 +37,8 @@ class SynthOptions:
     hfov_deg:     horizontal field of view; None = random 58-70 (phone-like), from the seed.
     engine:       'cycles' (photo-real, bpy), 'workbench' (bpy, flat studio light) or
                   'preview' (numpy ray-cast albedo, no bpy).
+    trajectory:   'walk' (a handheld video's frames) or 'photos' (a set of still photos taken from a
+                  few spots, turning there; core.synth.trajectory.generate_photo_trajectory).
     """
 
     seed: int = 0
@@ -54,6 +57,7 @@ class SynthOptions:
     threads: int = 0
     overwrite: bool = False
     depth_model: DepthNoiseModel = field(default_factory=DepthNoiseModel)
+    trajectory: str = "walk"
 
 
 def intrinsics_for(width: int, height: int, hfov_deg: float) -> np.ndarray:
@@ -65,7 +69,10 @@ def intrinsics_for(width: int, height: int, hfov_deg: float) -> np.ndarray:
 def scene_setup(options: SynthOptions) -> tuple[RoomLayout, np.ndarray, np.ndarray]:
     """(layout, poses (N, 4, 4), K) for the options: the pure-numpy part of a scene."""
     layout = generate_layout(options.seed, options.room_kind)
-    poses = generate_trajectory(layout, options.frames, options.seed)
+    if options.trajectory == "photos":
+        poses = generate_photo_trajectory(layout, options.frames, options.seed)
+    else:
+        poses = generate_trajectory(layout, options.frames, options.seed)
     rng = np.random.default_rng([int(options.seed), 0x51A7, 3])
     hfov = float(rng.uniform(58.0, 70.0)) if options.hfov_deg is None else float(options.hfov_deg)
     return layout, poses, intrinsics_for(options.width, options.height, hfov)
@@ -87,6 +94,8 @@ def synthesize(out_dir: str | Path, options: SynthOptions, log: Callable[[str], 
     """Write a whole scene to ``out_dir``. Returns a summary (counts and timings in seconds)."""
     if options.engine not in ENGINES:
         raise InputError(f"unknown engine {options.engine!r} (choose from {', '.join(ENGINES)})")
+    if options.trajectory not in TRAJECTORIES:
+        raise InputError(f"unknown trajectory {options.trajectory!r} (choose from {', '.join(TRAJECTORIES)})")
     if options.frames < 1 or options.width < 8 or options.height < 8:
         raise InputError("need at least 1 frame and an image of at least 8x8 pixels")
     out = Path(out_dir)

@@ -275,3 +275,78 @@ def camera_clearances(layout, poses_world: np.ndarray) -> tuple[np.ndarray, np.n
         d = np.where(points_in_polygon(xy, e), -d, d)
         obj_d = np.minimum(obj_d, d)
     return wall_d, obj_d
+
+
+def generate_photo_trajectory(layout, n_photos: int, seed: int) -> np.ndarray:
+    """(n_photos, 4, 4) camera-to-world poses of a handheld set of still photos, deterministic by ``seed``.
+
+    The photographer walks from spot to spot (0.8-2.0 m apart, preferring unexplored floor) and at
+    each spot takes 4-9 photos turning there, 25-50 degrees apart, fanning out about the direction to
+    the room's centre, now and then tilting up to the ceiling or down to the floor; between spots
+    0-3 photos are taken on the way. On a spot the phone turns about a pivot 0-0.35 m behind it (0:
+    turned about the lens; 0.35 m: the whole body turns with the phone held out), so the baseline
+    between its photos is a few millimetres to a few decimetres; the lens keeps the free space's
+    clearance from walls and furniture. A hand jitter of about 3 mm, eye height 1.3-1.6 m, small roll;
+    OpenCV camera axes, world frame of ``layout``.
+    """
+    if n_photos < 1:
+        raise ValueError("n_photos must be >= 1")
+    rng = np.random.default_rng([int(seed), 0x51A7, 6])
+    grid = free_space_grid(layout.footprint, [o.polygon for o in layout.obstacles])
+    mask = grid.largest_component()
+    cells = grid.cell_centres(mask)
+    if len(cells) == 0:
+        raise ValueError("the room has no free floor space for the camera")
+    centre = cells.mean(axis=0)
+    pos: list[list[float]] = []
+    yaw: list[float] = []
+    pitch: list[float] = []
+
+    def shoot(xy: np.ndarray, eye: float, heading: float, tilt: float) -> None:
+        if len(pos) < n_photos:
+            pos.append([float(xy[0]), float(xy[1]), eye])
+            yaw.append(heading + rng.normal(0.0, np.radians(2.0)))
+            pitch.append(tilt)
+
+    def towards_centre(xy: np.ndarray) -> float:
+        v = centre - xy
+        return float(np.arctan2(v[1], v[0])) if np.linalg.norm(v) > 0.3 else float(rng.uniform(-np.pi, np.pi))
+
+    spot = cells[rng.integers(len(cells))]
+    visited = [spot]
+    eye = rng.uniform(1.3, 1.6)
+    while len(pos) < n_photos:
+        count = int(rng.integers(4, 10))
+        turn = min(np.radians(rng.uniform(25.0, 50.0)), np.radians(200.0) / max(count - 1, 1))
+        turn *= rng.choice([-1.0, 1.0])
+        pivot_m = float(rng.choice([rng.uniform(0.0, 0.03), rng.uniform(0.1, 0.35)]))
+        tilt_at = int(rng.integers(count)) if rng.uniform() < 0.5 else -1  # a tilt up and down at one heading
+        heading = towards_centre(spot) - turn * (count - 1) / 2 + rng.uniform(-0.3, 0.3)
+        for k in range(count):
+            xy = spot + pivot_m * np.array([np.cos(heading), np.sin(heading)])
+            xy = xy if grid.is_free(xy[None], mask)[0] else spot  # the lens stays clear
+            tilts = [rng.uniform(-12.0, 5.0)]
+            if k == tilt_at:
+                tilts += [rng.uniform(25.0, 35.0), rng.uniform(-40.0, -30.0)]
+            for t in tilts:
+                shoot(xy, eye, heading, np.radians(t))
+            heading += turn * rng.uniform(0.8, 1.2)
+        # walk on to the next spot: far from the spots so far, a free straight path; photos on the way
+        d = np.linalg.norm(cells - spot, axis=1)
+        cand = np.nonzero((d >= 0.8) & (d <= 2.0))[0]
+        cand = [c for c in rng.permutation(cand)[:64] if _segment_free(grid, mask, spot, cells[c])]
+        if not cand:
+            cand = [int(rng.integers(len(cells)))]
+        explore = [np.min(np.linalg.norm(np.array(visited) - cells[c], axis=1)) + rng.uniform(0, 0.5) for c in cand]
+        nxt = cells[cand[int(np.argmax(explore))]]
+        for f in np.sort(rng.uniform(0.2, 0.8, int(rng.integers(0, 4)))):
+            xy = spot + f * (nxt - spot)
+            if grid.is_free(xy[None], mask)[0]:
+                shoot(xy, eye, towards_centre(xy) + rng.uniform(-0.5, 0.5), np.radians(rng.uniform(-12.0, 5.0)))
+        spot = nxt
+        visited.append(spot)
+        eye = float(np.clip(eye + rng.normal(0.0, 0.03), 1.3, 1.6))
+    pos_arr = np.asarray(pos) + rng.normal(0.0, 0.003, (n_photos, 3))
+    roll = np.radians(rng.uniform(-MAX_ROLL_DEG, MAX_ROLL_DEG, n_photos))
+    T_room = camera_from_angles(pos_arr, np.asarray(yaw), np.asarray(pitch), roll)
+    return np.einsum("ij,njk->nik", layout.world_from_room, T_room)
