@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from .config import ReconConfig
-from .errors import InputError, PlanarReconError
+from .errors import CancelledError, InputError, PlanarReconError
 from .geometry.fragments import FragmentBounds, fragment_bounds
 from .geometry.keyframes import KeyframeSelector, is_photo_set_mode, select_keyframes, sequence_keyframe_thresholds
 from .geometry.mvs_lines import sequence_wall_yaw_deg as room_wall_yaw_deg
@@ -194,14 +194,16 @@ def _depth_view(depth_m: np.ndarray, color_shape: tuple, K_color: np.ndarray, po
 
 
 def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str, max_depth_m: float,
-                     room_wall_yaw_deg: float | None, sweep_threads: int | None) -> dict[int, DepthView]:
+                     room_wall_yaw_deg: float | None, sweep_threads: int | None,
+                     cancel: Callable[[], bool] | None = None) -> dict[int, DepthView]:
     """mvs on a set of still photos: plane-sweep depth of every photo, {frame index: DepthView}.
 
     A set of photos is not a stream: each photo's stereo partners are chosen from the whole set (by
     view overlap and baseline, core.geometry.mvs.select_neighbours), so photos taken turning on one
     spot, which have millimetres of baseline among themselves, match the photos taken from the other
     spots. The photos are loaded at most 640 px wide (the stereo's 160 px and its 640 px output need no
-    more; a 12 MP set would not fit in memory); the depth maps then feed the fragments' volumes."""
+    more; a 12 MP set would not fit in memory); the depth maps then feed the fragments' volumes.
+    ``cancel()`` is asked between photos while they load and during the stereo (CancelledError)."""
     try:
         from .geometry.mvs import estimate_depth_maps
     except ImportError as exc:
@@ -212,6 +214,8 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
 
     colors, Ks, poses, shapes, Ks_full = [], [], [], [], []
     for i in keyframes:
+        if cancel is not None and cancel():
+            raise CancelledError("cancelled while loading the photos")
         f = sequence.frame(i)
         h, w = f.color.shape[:2]
         color, K = f.color, np.asarray(f.K_color, np.float64)
@@ -226,7 +230,8 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
         Ks_full.append(f.K_color)
     config = _mvs_config(room_wall_yaw_deg, (), sweep_threads)
     config.max_baseline_m = PHOTO_SET_MAX_BASELINE_M
-    depths = estimate_depth_maps(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config)
+    depths = estimate_depth_maps(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
+                                 cancel=cancel)
     return {i: _depth_view(d, shape, K, T) for i, d, shape, K, T in zip(keyframes, depths, shapes, Ks_full, poses)}
 
 
@@ -429,14 +434,17 @@ class Reconstructor:
                         else f"{self.room_wall_yaw_deg:.1f} deg")
         self.photo_set = is_photo_set_mode(cfg.keyframe_mode, getattr(sequence, "still_photos", False))
         if self.backend == "mvs" and self.photo_set:
-            if cancel is not None and cancel():
-                self._cancel(0)
-                return
+            # a set of photos: every photo's depth first, with partners from the whole set (cancellable)
             keys = select_keyframes(poses[:n], translation_m, rotation_deg)
             logger.info("stereo of the %d photos, partners from the whole set", len(keys))
             t0 = time.perf_counter()
-            self._photo_views = _photo_set_views(sequence, keys, self.device, cfg.resolved_max_depth_m("mvs"),
-                                                 self.room_wall_yaw_deg, cfg.sweep_threads)
+            try:
+                self._photo_views = _photo_set_views(sequence, keys, self.device, cfg.resolved_max_depth_m("mvs"),
+                                                     self.room_wall_yaw_deg, cfg.sweep_threads, cancel)
+            except CancelledError:
+                self._cancel(0)
+                self._t_end = time.perf_counter()
+                return
             self.stage_ms["geometry"] += 1000.0 * (time.perf_counter() - t0)
         pending: list[Frame] = []
         pending_idx: list[int] = []

@@ -629,3 +629,20 @@ def test_photo_set_depth_is_accurate_and_fused_at_640_px():
         # measured: 42-89 % valid, median error 0.17-0.24 %, 98.2-99.9 % within 5 %
         assert ok.mean() > 0.3 and np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.95, \
             (i, ok.mean(), np.median(rel), np.mean(rel < 0.05))
+
+
+def test_a_photo_set_stereo_can_be_cancelled():
+    """The stereo of a whole photo set runs before the first fragment; a cancel stops it within a
+    photo's sweep and leaves an empty, cancelled result."""
+    seq = _two_spot_photo_set(160, 120)
+    asked = []
+
+    def cancel_during_the_stereo() -> bool:
+        asked.append(1)
+        return len(asked) > 8  # the 6 photos load, then the sweeps begin
+
+    # one sweep thread, so the asks come in order (with more, the other threads' next asks stop them too)
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="photos", sweep_threads=1))
+    assert list(rec.run(seq, cancel=cancel_during_the_stereo)) == []
+    assert rec.result.cancelled and rec.result.planes == [] and rec.result.keyframe_indices == []
+    assert len(asked) == 9  # it stopped at the first "yes": the third photo's sweep never ran

@@ -31,13 +31,14 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import InputError
+from ..errors import CancelledError, InputError
 from .mvs_planar import (NeighbourView, PlanarFillConfig, apply_fills, colour_gain, cross_check_fills, propagate_fills,
                          propose_fills, segment_uniform_regions, snap_fill, wall_yaw_from_normals)
 from .mvs_ceiling import CeilingEdgeConfig, ceiling_from_wall_tops
@@ -177,7 +178,8 @@ class MvsResult:
 
 def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
                         device: str = "cpu", max_depth_m: float = 3.0,
-                        config: MvsConfig | None = None, previous: list[StereoView] = ()) -> list[np.ndarray]:
+                        config: MvsConfig | None = None, previous: list[StereoView] = (),
+                        cancel: Callable[[], bool] | None = None) -> list[np.ndarray]:
     """Per-keyframe depth from plane-sweep stereo against the other keyframes of the fragment.
 
     colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
@@ -187,9 +189,10 @@ def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
     all-zero map. ``previous``: keyframes of
     the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
     keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
-    fragment)."""
+    fragment). ``cancel()`` is asked before each keyframe's sweeps and before the planar fill; when it
+    returns True the call raises CancelledError."""
     return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
-                   previous=previous).depth_maps
+                   previous=previous, cancel=cancel).depth_maps
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -558,14 +561,15 @@ def upsample_depth(depth_hw: torch.Tensor, height: int, width: int, rel_tol: flo
 
 def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *, device: str = "cpu",
             max_depth_m: float = 3.0, config: MvsConfig | None = None,
-            previous: list[StereoView] = ()) -> MvsResult:
+            previous: list[StereoView] = (), cancel: Callable[[], bool] | None = None) -> MvsResult:
     """estimate_depth_maps plus diagnostics (neighbours, wall yaw, per-stage timings)."""
     cfg = config or MvsConfig()
     threads_before = torch.get_num_threads()
     if cfg.torch_threads is not None and str(device).startswith("cpu"):
         torch.set_num_threads(max(1, int(cfg.torch_threads)))
     try:
-        return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg, previous=previous)
+        return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg, previous=previous,
+                        cancel=cancel)
     finally:
         if torch.get_num_threads() != threads_before:
             torch.set_num_threads(threads_before)
@@ -579,17 +583,27 @@ def _sweep_workers(cfg: MvsConfig, device: torch.device, n_refs: int) -> int:
     return max(1, min(wanted, n_refs))
 
 
-def _map_refs(fn, refs: list[int], workers: int) -> dict:
+def _check_cancel(cancel: Callable[[], bool] | None) -> None:
+    if cancel is not None and cancel():
+        raise CancelledError("mvs: cancelled")
+
+
+def _map_refs(fn, refs: list[int], workers: int, cancel: Callable[[], bool] | None = None) -> dict:
     """{r: fn(r)} over the reference keyframes, in `workers` threads (torch and OpenCV release the GIL in
-    their kernels; each call stays on one core as the caller set torch's intra-op threads)."""
+    their kernels; each call stays on one core as the caller set torch's intra-op threads); ``cancel()``
+    is asked before each call (CancelledError)."""
+    def checked(r: int):
+        _check_cancel(cancel)
+        return fn(r)
+
     if workers <= 1:
-        return {r: fn(r) for r in refs}
+        return {r: checked(r) for r in refs}
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planarrecon-sweep") as pool:
-        return dict(zip(refs, pool.map(fn, refs)))
+        return dict(zip(refs, pool.map(checked, refs)))
 
 
 def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
-             previous: list[StereoView] = ()) -> MvsResult:
+             previous: list[StereoView] = (), cancel: Callable[[], bool] | None = None) -> MvsResult:
     t_start = time.perf_counter()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
@@ -653,7 +667,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         fam = _family(ones, cfg.fronto_planes, min_d, max_d, fronto=True)
         return _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d)
 
-    best: dict[int, _Best] = _map_refs(sweep_fronto, refs, workers)
+    best: dict[int, _Best] = _map_refs(sweep_fronto, refs, workers, cancel)
     timings["sweep_fronto"] = time.perf_counter() - t0
 
     # dominant wall direction
@@ -697,7 +711,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             fams = _merge(fams, _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d))
         return best[r] if fams is None else _merge(best[r], fams, cfg.family_cost_margin)
 
-    best = _map_refs(sweep_families, refs, workers)
+    best = _map_refs(sweep_families, refs, workers, cancel)
     timings["sweep_families"] = time.perf_counter() - t0
 
     # refinement on finer images
@@ -723,7 +737,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             inv = F.avg_pool2d(inv.reshape(1, 1, hf, wf), f).reshape(-1)  # back to the working grid
             return _Best(1.0 / inv.clamp_min(1e-9), b.cost, b.second, b.border, b.step_inv)
 
-        best = _map_refs(refined, refs, workers)
+        best = _map_refs(refined, refs, workers, cancel)
     timings["sweep_fine"] = time.perf_counter() - t0
 
     # filtering
@@ -740,6 +754,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     timings["filter"] = time.perf_counter() - t0
 
     # piecewise-planar densification of the holes
+    _check_cancel(cancel)
     t0 = time.perf_counter()
     dense = dict(sparse)
     fill_stats = {}
