@@ -485,6 +485,7 @@ class Reconstructor:
             # stopped early (cancel, Ctrl-C, an error): the unfinished fragment's keyframes were never fused
             if pending_idx and not self.complete:
                 del self.keyframe_indices[-len(pending_idx):]
+            self._photo_views = None  # the photo set's depth maps (up to 200 at 640 px) are fused by now
             self._t_end = time.perf_counter()
 
     def _neural_fragment(self, frames: list[Frame], max_depth: float, timings: dict[str, float]):
