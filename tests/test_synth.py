@@ -190,16 +190,23 @@ def test_scene_mesh_never_shares_vertices_between_planes(layouts):
 # --------------------------------------------------------------------------- trajectory (pure numpy)
 
 
+def _rigid_repeatable_clear(generate, L, n: int, seed: int) -> np.ndarray:
+    """The trajectory ``generate(L, n, seed)``, checked for what every camera path must be: rigid poses,
+    the same for the same seed and different for another, at eye height, clear of walls and furniture."""
+    P = generate(L, n, seed)
+    assert P.shape == (n, 4, 4) and all(_rigid(T) for T in P)
+    assert np.array_equal(P, generate(L, n, seed))
+    assert not np.allclose(P, generate(L, n, seed + 100))
+    z = P[:, 2, 3]
+    assert z.min() >= 1.2 - 0.01 and z.max() <= 1.7 + 0.01
+    wall_d, obj_d = camera_clearances(L, P)
+    assert wall_d.min() > 0.45 and obj_d.min() > 0.3, (seed, wall_d.min(), obj_d.min())
+    return P
+
+
 def test_trajectory_is_smooth_handheld_and_clear_of_everything(layouts):
     for seed, L in layouts.items():
-        P = generate_trajectory(L, 90, seed)
-        assert P.shape == (90, 4, 4) and all(_rigid(T) for T in P)
-        assert np.array_equal(P, generate_trajectory(L, 90, seed))
-        assert not np.allclose(P, generate_trajectory(L, 90, seed + 100))
-        z = P[:, 2, 3]
-        assert z.min() >= 1.2 - 0.01 and z.max() <= 1.7 + 0.01
-        wall_d, obj_d = camera_clearances(L, P)
-        assert wall_d.min() > 0.45 and obj_d.min() > 0.3, (seed, wall_d.min(), obj_d.min())
+        P = _rigid_repeatable_clear(generate_trajectory, L, 90, seed)
         steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
         assert steps.max() < 0.15 and steps.mean() > 0.02
         R = P[:, :3, :3]
@@ -212,14 +219,7 @@ def test_trajectory_is_smooth_handheld_and_clear_of_everything(layouts):
 
 def test_photo_trajectory_turns_on_a_few_spots_and_stays_clear(layouts):
     for seed, L in layouts.items():
-        P = generate_photo_trajectory(L, 36, seed)
-        assert P.shape == (36, 4, 4) and all(_rigid(T) for T in P)
-        assert np.array_equal(P, generate_photo_trajectory(L, 36, seed))
-        assert not np.allclose(P, generate_photo_trajectory(L, 36, seed + 100))
-        wall_d, obj_d = camera_clearances(L, P)
-        assert wall_d.min() > 0.45 and obj_d.min() > 0.3, (seed, wall_d.min(), obj_d.min())
-        z = P[:, 2, 3]
-        assert z.min() >= 1.2 - 0.01 and z.max() <= 1.7 + 0.01
+        P = _rigid_repeatable_clear(generate_photo_trajectory, L, 36, seed)
         # photos turning on spots (decimetres apart at most), spots 0.8-2 m apart, photos on the way
         steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
         assert np.mean(steps < 0.35) > 0.6 and steps.max() < 2.5 and np.ptp(P[:, :2, 3], axis=0).max() > 0.8, \

@@ -144,6 +144,17 @@ def camera_from_angles(position: np.ndarray, yaw: np.ndarray, pitch: np.ndarray,
     return T
 
 
+def _walkable(layout) -> tuple[FreeSpaceGrid, np.ndarray, np.ndarray]:
+    """(free-space grid, its largest connected part as a mask, that part's cell centres (M, 2)) of the
+    layout's floor, room frame; ValueError when nowhere is free."""
+    grid = free_space_grid(layout.footprint, [o.polygon for o in layout.obstacles])
+    mask = grid.largest_component()
+    cells = grid.cell_centres(mask)
+    if len(cells) == 0:
+        raise ValueError("the room has no free floor space for the camera")
+    return grid, mask, cells
+
+
 def generate_trajectory(layout, n_frames: int, seed: int, step_m: float | None = None) -> np.ndarray:
     """(n_frames, 4, 4) camera-to-world poses (world frame of ``layout``), deterministic by ``seed``.
 
@@ -153,11 +164,7 @@ def generate_trajectory(layout, n_frames: int, seed: int, step_m: float | None =
     if n_frames < 1:
         raise ValueError("n_frames must be >= 1")
     rng = np.random.default_rng([int(seed), 0x51A7, 2])
-    grid = free_space_grid(layout.footprint, [o.polygon for o in layout.obstacles])
-    mask = grid.largest_component()
-    cells = grid.cell_centres(mask)
-    if len(cells) == 0:
-        raise ValueError("the room has no free floor space for the camera")
+    grid, mask, cells = _walkable(layout)
     step = rng.uniform(0.04, 0.07) if step_m is None else float(step_m)
     target_len = max(0.3, step * max(n_frames - 1, 1))
     # waypoints: a random walk that prefers unexplored space
@@ -292,11 +299,7 @@ def generate_photo_trajectory(layout, n_photos: int, seed: int) -> np.ndarray:
     if n_photos < 1:
         raise ValueError("n_photos must be >= 1")
     rng = np.random.default_rng([int(seed), 0x51A7, 6])
-    grid = free_space_grid(layout.footprint, [o.polygon for o in layout.obstacles])
-    mask = grid.largest_component()
-    cells = grid.cell_centres(mask)
-    if len(cells) == 0:
-        raise ValueError("the room has no free floor space for the camera")
+    grid, mask, cells = _walkable(layout)
     centre = cells.mean(axis=0)
     pos: list[list[float]] = []
     yaw: list[float] = []
