@@ -646,3 +646,55 @@ def test_a_photo_set_stereo_can_be_cancelled():
     assert list(rec.run(seq, cancel=cancel_during_the_stereo)) == []
     assert rec.result.cancelled and rec.result.planes == [] and rec.result.keyframe_indices == []
     assert len(asked) == 9  # it stopped at the first "yes": the third photo's sweep never ran
+
+
+class _PortraitAmongLandscape(MemorySequence):
+    """The two-spot photo set with photos 1 and 4 taken in portrait: the phone turned a quarter turn
+    about its lens (the image 120x160 instead of 160x120, same focal length)."""
+
+    def frame(self, i: int):
+        from planarrecon_blender.core.io.frames import Frame
+        from tests.scenes import render
+
+        if i not in (1, 4):
+            return super().frame(i)
+        K = self.K.copy()
+        K[0, 2], K[1, 2] = self.height / 2, self.width / 2
+        turned = self._poses[i].copy()
+        turned[:3, :3] = turned[:3, :3] @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        color, _, _ = render(self.quads, K, turned, self.height, self.width)
+        return Frame(index=i, name=str(i), color=color, K_color=K, pose=turned)
+
+
+def test_a_photo_set_of_portrait_and_landscape_photos_is_matched_as_one():
+    """The stereo needs one image size: portrait photos are turned to landscape with their cameras
+    (and a photo of another size is resized), so every pixel keeps its ray and the depth is right."""
+    from planarrecon_blender.core import pipeline
+    from tests.scenes import render
+
+    base = _two_spot_photo_set(160, 120)
+    seq = _PortraitAmongLandscape(base.quads, base.poses, 160, 120, with_depth=False)
+    assert seq.frame(1).color.shape == (160, 120, 3)
+    views = pipeline._photo_set_views(seq, list(range(6)), "cpu", 5.0, None, None)
+    for i, v in views.items():
+        h, w = v.depth_m.shape
+        assert (h, w) == (120, 160)
+        _, gt, _ = render(seq.quads, v.K, v.pose_c2w, w, h)  # what the (turned) camera of the view sees
+        ok = v.depth_m > 0
+        rel = np.abs(v.depth_m[ok] - gt[ok]) / gt[ok]
+        # measured: 45-63 % valid, median error 0.14-0.20 %, 98-100 % within 5 %
+        assert ok.mean() > 0.3 and np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.95, \
+            (i, ok.mean(), np.median(rel), np.mean(rel < 0.05))
+    # the turned camera sees what the photo showed: its pixel (u', v') is the photo's (v, h - u')
+    photo = seq.frame(4).color
+    turned, _, _ = render(seq.quads, views[4].K, views[4].pose_c2w, 160, 120)
+    assert np.mean(np.abs(turned.astype(int) - np.rot90(photo, -1).astype(int))) < 1.0  # measured: 0
+    # the whole run: with partners from each photo's own fragment the mixed sizes were an InputError
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="photos"))
+    assert min(u.n_surface_points for u in rec.run(seq)) > 500
+    with pytest.raises(InputError, match="must share one size"):
+        list(stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all")).run(seq))
+    # a photo of another size is resized, its intrinsics scaled per axis
+    colors, Ks, poses = pipeline.one_image_size([np.zeros((120, 160, 3), np.uint8)] * 2 +
+                                                [np.zeros((90, 160, 3), np.uint8)], [base.K] * 3, list(base.poses[:3]))
+    assert [c.shape for c in colors] == [(120, 160, 3)] * 3 and np.allclose(Ks[2], np.diag([1.0, 120 / 90, 1.0]) @ base.K)
