@@ -642,10 +642,21 @@ def test_a_photo_set_stereo_can_be_cancelled():
         return len(asked) > 8  # the 6 photos load, then the sweeps begin
 
     # one sweep thread, so the asks come in order (with more, the other threads' next asks stop them too)
-    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="photos", sweep_threads=1))
+    config = ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="photos", sweep_threads=1)
+    rec = stand_in(config)
     assert list(rec.run(seq, cancel=cancel_during_the_stereo)) == []
     assert rec.result.cancelled and rec.result.planes == [] and rec.result.keyframe_indices == []
     assert len(asked) == 9  # it stopped at the first "yes": the third photo's sweep never ran
+    # the planar fill asks too, keyframe by keyframe: a "yes" to the stereo's last ask stops it
+    from planarrecon_blender.core import pipeline
+
+    stereo_asks = []
+    pipeline._photo_set_views(seq, list(range(6)), "cpu", 5.0, None, 1, cancel=lambda: stereo_asks.append(1) or False)
+    assert len(stereo_asks) > 6 + 2 * 6  # more than the loads and the two sweep passes: the fill's steps
+    late = []
+    rec = stand_in(config)
+    assert list(rec.run(seq, cancel=lambda: late.append(1) or len(late) >= len(stereo_asks))) == []
+    assert rec.result.cancelled and len(late) == len(stereo_asks)
 
 
 class _PortraitAmongLandscape(MemorySequence):

@@ -189,7 +189,7 @@ def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
     all-zero map. ``previous``: keyframes of
     the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
     keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
-    fragment). ``cancel()`` is asked before each keyframe's sweeps and before the planar fill; when it
+    fragment). ``cancel()`` is asked before each keyframe's sweeps and planar-fill steps; when it
     returns True the call raises CancelledError."""
     return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
                    previous=previous, cancel=cancel).depth_maps
@@ -754,14 +754,13 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     timings["filter"] = time.perf_counter() - t0
 
     # piecewise-planar densification of the holes
-    _check_cancel(cancel)
     t0 = time.perf_counter()
     dense = dict(sparse)
     fill_stats = {}
     if cfg.planar_fill.enabled:
         dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
                                          yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
-                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges)
+                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges, cancel)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
@@ -807,14 +806,16 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
                  yaw_deg: float | None, yaw_trusted: bool, h: int, w: int, min_d: float, max_d: float,
                  cfg: PlanarFillConfig, room_planes: tuple = (),
                  lent_depth: dict[int, np.ndarray] | None = None,
-                 ceiling_cfg: CeilingEdgeConfig | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+                 ceiling_cfg: CeilingEdgeConfig | None = None,
+                 cancel: Callable[[], bool] | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
     propagated across shared edges, then the fragment's room-bounding planes (core/geometry/mvs_layout.py)
     in what is left; each fill checked against the stereo neighbours (photometric, free space of their
     stereo depth), then against their filled maps. ``lent_depth``: the depth of neighbours lent by the
-    previous fragment (the maps it gave them), by index."""
+    previous fragment (the maps it gave them), by index. ``cancel()`` is asked before each keyframe's
+    step (CancelledError)."""
     used = sorted({i for r in refs for i in [r, *neighbours[r]]})
     rgb = {i: cv2.resize(np.ascontiguousarray(colors[i]), (w, h), interpolation=cv2.INTER_AREA)
            if colors[i].shape[:2] != (h, w) else np.ascontiguousarray(colors[i]) for i in used}
@@ -832,6 +833,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
     fills, stats, labels, views = {}, {}, {}, {}
     axes_w = _dominant_axes_world(yaw_deg if yaw_trusted else None)
     for r in refs:  # region planes (without a trusted wall direction only horizontal normals snap)
+        _check_cancel(cancel)
         views[r] = views_of(r, sparse)
         for view in views[r]:
             view.gain = colour_gain(rgb_f[r], sparse[r], rays_np[r], view, h, w)
@@ -849,6 +851,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         fill_yaw = from_fills if from_fills is not None else yaw_deg
     axes_w = _dominant_axes_world(fill_yaw)
     for r in refs:  # snap, then propagate across the regions' shared edges
+        _check_cancel(cancel)
         R = poses[r][:3, :3]
         axes_cam = axes_w @ R
         fills[r] = [snap_fill(f, rays_np[r], axes_cam, cfg, min_d, max_d) for f in fills[r]]
@@ -869,6 +872,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         if ceiling_cfg is not None and ceiling_cfg.enabled and not any(n_w[2] < -0.9 for n_w, _ in room):
             room += _ceiling_from_edges(room, colors, sparse, fills, refs, Ks_w, poses, rays_np, w, ceiling_cfg)
         for r in refs:
+            _check_cancel(cancel)
             more, st = layout_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], poses[r], room,
                                     cfg, min_depth_m=min_d, max_depth_m=max_d, second=tuple(range(n_found, len(room))))
             fills[r] += more
@@ -876,6 +880,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
     first = {r: apply_fills(sparse[r], fills[r]) for r in refs}
     dense = {}
     for r in refs:
+        _check_cancel(cancel)
         kept = cross_check_fills(fills[r], rays_np[r], views_of(r, first), h, w, cfg)
         stats[r]["cross_checked"] = len(kept)
         dense[r] = apply_fills(sparse[r], kept)
