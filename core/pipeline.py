@@ -205,7 +205,7 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
     more; a 12 MP set would not fit in memory); the depth maps then feed the fragments' volumes.
     ``cancel()`` is asked between photos while they load and during the stereo (CancelledError)."""
     try:
-        from .geometry.mvs import estimate_depth_maps
+        from .geometry.mvs import estimate_depth_maps, one_image_size
     except ImportError as exc:
         raise PlanarReconError(f"the 'mvs' geometry backend is not available in this build ({exc})") from exc
     import cv2
@@ -226,48 +226,12 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
         colors.append(color)
         Ks.append(K)
         poses.append(np.asarray(f.pose, np.float64))
-    colors, Ks, poses = one_image_size(colors, Ks, poses)
+    colors, Ks, poses = one_image_size(colors, Ks, poses)  # the stereo matches one image size
     config = _mvs_config(room_wall_yaw_deg, (), sweep_threads)
     config.max_baseline_m = PHOTO_SET_MAX_BASELINE_M
     depths = estimate_depth_maps(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
                                  cancel=cancel)
     return {i: _depth_view(d, c.shape, K, T) for i, d, c, K, T in zip(keyframes, depths, colors, Ks, poses)}
-
-
-def one_image_size(colors: list[np.ndarray], Ks: list[np.ndarray],
-                   poses: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """Photos of a set brought to one size (the stereo matches images of one size), the camera of each
-    changed to match, so every pixel still sees the same ray.
-
-    The most common size is the target. A photo of the other orientation (portrait among landscape) is
-    turned a quarter turn clockwise, its camera rolled with it about the optical axis (pose times a
-    rotation, fx / fy and the principal point swapped); what still differs is resized, with the
-    intrinsics scaled along each axis. colors: HxWx3 uint8; Ks: 3x3 pixels; poses: 4x4 camera-to-world."""
-    import cv2
-
-    sizes = [c.shape[:2] for c in colors]
-    if len(set(sizes)) <= 1:
-        return list(colors), list(Ks), list(poses)
-    H, W = max(set(sizes), key=sizes.count)
-    roll = np.eye(4)
-    roll[:3, :3] = [[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # new camera axes in the old frame
-    out_c, out_K, out_T = [], [], []
-    for color, K, T in zip(colors, Ks, poses):
-        h, w = color.shape[:2]
-        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
-        if (h, w) != (H, W) and (h > w) != (H > W):
-            # clockwise: new pixel (u', v') = (h - v, u) in continuous pixel coordinates
-            color = cv2.rotate(color, cv2.ROTATE_90_CLOCKWISE)
-            K = np.array([[K[1, 1], 0.0, h - K[1, 2]], [0.0, K[0, 0], K[0, 2]], [0.0, 0.0, 1.0]])
-            T = T @ roll
-            h, w = w, h
-        if (h, w) != (H, W):
-            color = cv2.resize(color, (W, H), interpolation=cv2.INTER_AREA)
-            K = np.diag([W / w, H / h, 1.0]) @ K
-        out_c.append(np.ascontiguousarray(color))
-        out_K.append(K)
-        out_T.append(T)
-    return out_c, out_K, out_T
 
 
 def _photo_refined(planes: list, frames: list[Frame], config: Any, edge_config: Any = None) -> list:

@@ -706,6 +706,8 @@ def test_a_photo_set_of_portrait_and_landscape_photos_is_matched_as_one():
     with pytest.raises(InputError, match="must share one size"):
         list(stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all")).run(seq))
     # a photo of another size is resized, its intrinsics scaled per axis
-    colors, Ks, poses = pipeline.one_image_size([np.zeros((120, 160, 3), np.uint8)] * 2 +
+    from planarrecon_blender.core.geometry.mvs import one_image_size
+
+    colors, Ks, poses = one_image_size([np.zeros((120, 160, 3), np.uint8)] * 2 +
                                                 [np.zeros((90, 160, 3), np.uint8)], [base.K] * 3, list(base.poses[:3]))
     assert [c.shape for c in colors] == [(120, 160, 3)] * 3 and np.allclose(Ks[2], np.diag([1.0, 120 / 90, 1.0]) @ base.K)

@@ -220,6 +220,40 @@ def _validate(colors, Ks, poses) -> tuple[int, int]:
     return size if size is not None else (0, 0)
 
 
+def one_image_size(colors: list[np.ndarray], Ks: list[np.ndarray],
+                   poses: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Photos of a set brought to one size (the stereo matches images of one size), the camera of each
+    changed to match, so every pixel still sees the same ray.
+
+    The most common size is the target. A photo of the other orientation (portrait among landscape) is
+    turned a quarter turn clockwise, its camera rolled with it about the optical axis (pose times a
+    rotation, fx / fy and the principal point swapped); what still differs is resized, with the
+    intrinsics scaled along each axis. colors: HxWx3 uint8; Ks: 3x3 pixels; poses: 4x4 camera-to-world."""
+    sizes = [c.shape[:2] for c in colors]
+    if len(set(sizes)) <= 1:
+        return list(colors), list(Ks), list(poses)
+    H, W = max(set(sizes), key=sizes.count)
+    roll = np.eye(4)
+    roll[:3, :3] = [[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # new camera axes in the old frame
+    out_c, out_K, out_T = [], [], []
+    for color, K, T in zip(colors, Ks, poses):
+        h, w = color.shape[:2]
+        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
+        if (h, w) != (H, W) and (h > w) != (H > W):
+            # clockwise: new pixel (u', v') = (h - v, u) in continuous pixel coordinates
+            color = cv2.rotate(color, cv2.ROTATE_90_CLOCKWISE)
+            K = np.array([[K[1, 1], 0.0, h - K[1, 2]], [0.0, K[0, 0], K[0, 2]], [0.0, 0.0, 1.0]])
+            T = T @ roll
+            h, w = w, h
+        if (h, w) != (H, W):
+            color = cv2.resize(color, (W, H), interpolation=cv2.INTER_AREA)
+            K = np.diag([W / w, H / h, 1.0]) @ K
+        out_c.append(np.ascontiguousarray(color))
+        out_K.append(K)
+        out_T.append(T)
+    return out_c, out_K, out_T
+
+
 def _working_size(height: int, width: int, working_width_px: int) -> tuple[int, int]:
     if working_width_px <= 0 or working_width_px >= width:
         return height, width
