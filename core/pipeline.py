@@ -195,7 +195,8 @@ def _depth_view(depth_m: np.ndarray, color_shape: tuple, K_color: np.ndarray, po
 
 def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str, max_depth_m: float,
                      room_wall_yaw_deg: float | None, sweep_threads: int | None,
-                     cancel: Callable[[], bool] | None = None) -> dict[int, DepthView]:
+                     cancel: Callable[[], bool] | None = None,
+                     progress: Callable[[str, float], None] | None = None) -> dict[int, DepthView]:
     """mvs on a set of still photos: plane-sweep depth of every photo, {frame index: DepthView}.
 
     A set of photos is not a stream: each photo's stereo partners are chosen from the whole set (by
@@ -203,7 +204,9 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
     spot, which have millimetres of baseline among themselves, match the photos taken from the other
     spots. The photos are loaded at most 640 px wide (the stereo's 160 px and its 640 px output need no
     more; a 12 MP set would not fit in memory); the depth maps then feed the fragments' volumes.
-    ``cancel()`` is asked between photos while they load and during the stereo (CancelledError)."""
+    ``cancel()`` is asked between photos while they load and during the stereo (CancelledError);
+    ``progress(step, fraction)`` is told what is done: "loading the photos", then "stereo of the
+    photos", each with the fraction of it done (0-1)."""
     try:
         from .geometry.mvs import estimate_depth_maps, one_image_size
     except ImportError as exc:
@@ -212,10 +215,15 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
 
     from .io.scannet import scale_intrinsics
 
+    def told(step: str, fraction: float) -> None:
+        if progress is not None:
+            progress(step, fraction)
+
     colors, Ks, poses = [], [], []
-    for i in keyframes:
+    for count, i in enumerate(keyframes):
         if cancel is not None and cancel():
             raise CancelledError("cancelled while loading the photos")
+        told("loading the photos", count / len(keyframes))
         f = sequence.frame(i)
         h, w = f.color.shape[:2]
         color, K = f.color, np.asarray(f.K_color, np.float64)
@@ -230,7 +238,8 @@ def _photo_set_views(sequence: FrameSequence, keyframes: list[int], device: str,
     config = _mvs_config(room_wall_yaw_deg, (), sweep_threads)
     config.max_baseline_m = PHOTO_SET_MAX_BASELINE_M
     depths = estimate_depth_maps(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
-                                 cancel=cancel)
+                                 cancel=cancel, progress=lambda f: told("stereo of the photos", f))
+    told("stereo of the photos", 1.0)
     return {i: _depth_view(d, c.shape, K, T) for i, d, c, K, T in zip(keyframes, depths, colors, Ks, poses)}
 
 
@@ -389,12 +398,16 @@ class Reconstructor:
 
     # -------------------------------------------------------------------------------- loop
 
-    def run(self, sequence: FrameSequence, cancel: Callable[[], bool] | None = None) -> Iterator[FragmentUpdate]:
+    def run(self, sequence: FrameSequence, cancel: Callable[[], bool] | None = None,
+            progress: Callable[[str, float], None] | None = None) -> Iterator[FragmentUpdate]:
         """Stream the sequence and yield one FragmentUpdate per fragment.
 
         ``cancel()`` is checked before every frame and between fragments; when it returns True
         the loop stops cleanly (the unfinished fragment is dropped) and ``result`` keeps the
-        map built so far, with ``result.cancelled`` set.
+        map built so far, with ``result.cancelled`` set. ``progress(step, fraction)`` is told about
+        the work that comes before the first fragment and takes long: a photo set's stereo ("loading
+        the photos", "stereo of the photos", each with the fraction done, 0-1); the fragments
+        themselves report through their updates (``frames_done``).
         """
         cfg = self.config
         self._reset(sequence)
@@ -439,7 +452,7 @@ class Reconstructor:
             t0 = time.perf_counter()
             try:
                 self._photo_views = _photo_set_views(sequence, keys, self.device, cfg.resolved_max_depth_m("mvs"),
-                                                     self.room_wall_yaw_deg, cfg.sweep_threads, cancel)
+                                                     self.room_wall_yaw_deg, cfg.sweep_threads, cancel, progress)
             except CancelledError:
                 self._cancel(0)
                 self._t_end = time.perf_counter()

@@ -89,9 +89,14 @@ def reconstruct_into_scene(scene: bpy.types.Scene, path: str, config, engine, cr
                                   config.keyframe_rotation_deg)
         bo.create_keyframe_cameras(scene, sequence, keys)
 
+    printed: list = [None]
+
     def apply(message):
         applier.apply(message)
         if type(message).__name__ in ("FragmentBuilt", "Finished"):
+            log(f"  {applier.status_text}")
+        elif type(message).__name__ == "Preparing" and message.milestone != printed[0]:
+            printed[0] = message.milestone  # a photo set's stereo: one line per tenth
             log(f"  {applier.status_text}")
 
     produce(engine, path, config, emit=apply, is_cancelled=lambda: False, live_meshes=False)

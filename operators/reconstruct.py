@@ -8,7 +8,8 @@ back. Esc asks the worker to stop and keeps what was built. In background mode
 (``bpy.app.background``, no event loop: timers and modal handlers never run) the operator runs
 synchronously in ``execute()``, every step at once.
 
-Messages (plain Python, made in the worker): Opened, FragmentBuilt, Finished, Failed, then Done.
+Messages (plain Python, made in the worker): Opened, Preparing (work before the first fragment: a photo
+set's stereo), FragmentBuilt, Finished, Failed, then Done.
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ class Opened:
     path: str
     frames: int
     has_depth: bool
+
+
+@dataclass
+class Preparing:
+    """Work before the first fragment that takes long (a photo set's stereo): ``step`` is what runs,
+    ``fraction`` how much of it is done (0-1). Sent when the whole percent changes."""
+
+    step: str
+    fraction: float
+
+    @property
+    def milestone(self) -> tuple[str, int]:
+        """(step, tenths done): what a log prints once."""
+        return self.step, int(10 * self.fraction + 1e-9)
 
 
 @dataclass
@@ -97,8 +112,16 @@ def produce(engine, path: str, config, emit: Callable[[Any], None], is_cancelled
         reconstructor = engine.Reconstructor(config)
         live: dict[int, Any] = {}
         cancelled = False
+        sent: list = [None]
+
+        def preparing(step: str, fraction: float) -> None:  # from the engine's threads, one call at a time
+            key = (step, int(100 * fraction + 1e-9))
+            if key != sent[0]:
+                sent[0] = key
+                emit(Preparing(step=step, fraction=float(fraction)))
+
         try:
-            for update in reconstructor.run(sequence, cancel=is_cancelled):
+            for update in reconstructor.run(sequence, cancel=is_cancelled, progress=preparing):
                 # update.planes is a snapshot of the whole map: ids that left it are gone (merged or dropped)
                 snapshot = {int(plane.id): plane for plane in update.planes}
                 removed = sorted((set(live) - set(snapshot)) | {int(i) for i in update.removed})
@@ -194,6 +217,7 @@ class SceneApplier:
         self.frames_done = 0
         self.frames_total = 0
         self.fragments = 0
+        self.preparing: Preparing | None = None
         self.live_plane_count = 0
         self.final_done = 0
         self.final_total = 0
@@ -202,7 +226,7 @@ class SceneApplier:
         self.cancelled = False
         self.finished = False
         self.done = False
-        #: (kind, step) in order; kind is "opened", "fragment", "final", "failed" or "done"
+        #: (kind, step) in order; kind is "opened", "preparing", "fragment", "final", "failed" or "done"
         self._steps: deque[tuple[str, Callable[[], None]]] = deque()
         self._step_estimate_s = 0.0
 
@@ -210,6 +234,8 @@ class SceneApplier:
     def progress(self) -> float:
         if self.finished:
             return 1.0
+        if self.preparing is not None and self.fragments == 0:
+            return self.preparing.fraction
         return self.frames_done / self.frames_total if self.frames_total else 0.0
 
     @property
@@ -231,6 +257,8 @@ class SceneApplier:
             return f"{self.plane_count} planes" + (" (cancelled)" if self.cancelled else "")
         if self.final_total:
             return f"{self.sequence_name}: textured planes {self.final_done}/{self.final_total}"
+        if self.preparing is not None and self.fragments == 0:
+            return f"{self.sequence_name}: {self.preparing.step} {100 * self.preparing.fraction:.0f} %"
         return (f"{self.sequence_name}: fragment {self.fragments}, {self.frames_done}/{self.frames_total} frames, "
                 f"{max(self.plane_count, self.live_plane_count)} planes")
 
@@ -271,6 +299,8 @@ class SceneApplier:
         """Queue the steps that apply ``message``."""
         if isinstance(message, Opened):
             self._push("opened", lambda: self._open(message))
+        elif isinstance(message, Preparing):
+            self._push("preparing", lambda: setattr(self, "preparing", message))
         elif isinstance(message, FragmentBuilt):
             self._push("fragment", lambda: self._count_fragment(message))
             if message.meshes is None:
@@ -438,9 +468,16 @@ class ReconstructModal:
         engine, path, config = prepared
         self._applier = applier = SceneApplier(context.scene, path, config)
 
+        printed: list = [None]
+
         def apply(message):
             applier.apply(message)
-            if isinstance(message, (FragmentBuilt, Finished)) and bpy.app.background:
+            if not bpy.app.background:
+                return
+            if isinstance(message, Preparing) and message.milestone != printed[0]:
+                printed[0] = message.milestone
+                print(f"PlanarRecon: {applier.status_text}", flush=True)
+            elif isinstance(message, (FragmentBuilt, Finished)):
                 print(f"PlanarRecon: {applier.status_text}", flush=True)
 
         produce(engine, path, config, emit=apply, is_cancelled=lambda: False, live_meshes=False)

@@ -141,15 +141,19 @@ class FakeEngine:
     """open_sequence = the real reader; Reconstructor yields the analytic room's planes over a few
     fragments (one plane is added, then removed, to exercise removals); meshes are the exact quads;
     textures are the quads' own textures. ``gate``: a threading.Event the run waits on after each
-    fragment (to test cancelling while the worker is busy). Records the threads it ran in."""
+    fragment (to test cancelling while the worker is busy). ``preparing``: (step, fraction) pairs told
+    to run()'s progress before the first fragment (a photo set's stereo), after which the run waits on
+    ``preparing_gate`` when one is given. Records the threads it ran in."""
 
     def __init__(self, quads, fragments: int = 3, gate: threading.Event | None = None,
-                 package: str = "planarrecon_blender"):
+                 package: str = "planarrecon_blender", preparing: tuple = (),
+                 preparing_gate: threading.Event | None = None):
         self.core = lambda name: importlib.import_module(f"{package}.core.{name}")
         open_sequence = self.core("io.open").open_sequence
         self.quads = {q.plane_id: q for q in quads}
         self.fragments = fragments
         self.gate = gate
+        self.preparing, self.preparing_gate = list(preparing), preparing_gate
         self.threads: set[str] = set()
         #: the plane ids passed as context to each live (per-fragment) meshing
         self.contexts: list[list[int]] = []
@@ -163,8 +167,8 @@ class FakeEngine:
                 self._keys: list = []
                 self._wfi = np.eye(4)
 
-            def run(self, sequence, cancel=None):
-                return engine._run(self, sequence, cancel)
+            def run(self, sequence, cancel=None, progress=None):
+                return engine._run(self, sequence, cancel, progress)
 
             @property
             def result(self):
@@ -183,7 +187,7 @@ class FakeEngine:
         return Plane(id=pid, normal=q.normal, offset=q.offset, points=corners.astype(np.float32),
                      support=100.0, label=label, fragments_seen=[0])
 
-    def _run(self, recon, sequence, cancel):
+    def _run(self, recon, sequence, cancel, progress=None):
         select_keyframes = self.core("geometry.keyframes").select_keyframes
         self.threads.add(threading.current_thread().name)
         recon._wfi = np.asarray(sequence.world_from_input)
@@ -193,6 +197,11 @@ class FakeEngine:
         chunks = np.array_split(np.array(ids), self.fragments)
         extra_id = 999
         n = len(sequence)
+        for step, fraction in self.preparing:
+            if progress is not None:
+                progress(step, fraction)
+        if self.preparing and self.preparing_gate is not None:
+            self.preparing_gate.wait(timeout=10)
         for k, chunk in enumerate(chunks):
             if cancel is not None and cancel():
                 return

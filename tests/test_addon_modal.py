@@ -144,6 +144,48 @@ def test_escape_cancels_and_keeps_what_was_built(ext, rec, scene, room, monkeypa
     assert not op._job.thread.is_alive()
 
 
+def test_a_photo_sets_stereo_shows_its_progress_before_the_first_fragment(ext, rec, scene, room, monkeypatch):
+    """The engine's work before its first fragment (a photo set's stereo) moves the bar and names
+    itself in the status text; the fragments' frames take the bar over when they come."""
+    gate = threading.Event()
+    told = [("loading the photos", k / 10) for k in range(10)] + \
+           [("stereo of the photos", k / 2000) for k in range(1001)]  # 0 ... 0.5 in steps of 0.05 %
+    engine = common.FakeEngine(room[1], package=ext.package, preparing=told, preparing_gate=gate)
+    monkeypatch.setattr(rec, "load_engine", lambda: engine)
+    op, ctx = make_operator(rec), common.fake_context(scene)
+    try:
+        assert op.invoke(ctx, FakeEvent("NONE")) == {"RUNNING_MODAL"}
+        deadline = time.monotonic() + 20
+        while "stereo of the photos 50 %" not in (ctx.workspace.texts[-1] or "") and time.monotonic() < deadline:
+            assert op.modal(ctx, FakeEvent("TIMER")) == {"RUNNING_MODAL"}
+            time.sleep(0.01)
+        assert ctx.workspace.texts[-1].startswith("PlanarRecon: room: stereo of the photos 50 %")
+        assert ctx.window_manager.planarrecon_run.progress == pytest.approx(0.5)
+        assert not plane_objects()
+    finally:
+        gate.set()
+    assert tick_until_done(op, ctx) == {"FINISHED"}
+    texts = [t for t in ctx.workspace.texts if t]
+    assert any("fragment 3" in t for t in texts), texts
+    assert len(plane_objects()) == len(room[1]) and ctx.window_manager.planarrecon_run.progress == pytest.approx(1.0)
+
+
+def test_progress_before_the_first_fragment_is_sent_once_per_percent(ext, room):
+    """The worker's queue gets one Preparing message per whole percent, not one per report."""
+    module = common.ext_module("operators.reconstruct")
+    config = common.ext_module("core.config").ReconConfig()
+    told = [("stereo of the photos", k / 2000) for k in range(2001)]
+    engine = common.FakeEngine(room[1], package=ext.package, preparing=told)
+    messages = []
+    module.produce(engine, str(room[0]), config, emit=messages.append, is_cancelled=lambda: False,
+                   bake=False, live_meshes=False)
+    preparing = [m for m in messages if isinstance(m, module.Preparing)]
+    assert [round(100 * m.fraction) for m in preparing] == list(range(101))
+    assert isinstance(messages[0], module.Opened) and isinstance(messages[1], module.Preparing)
+    assert isinstance(messages[102], module.FragmentBuilt)  # after every Preparing message
+    assert preparing[37].milestone == ("stereo of the photos", 3)
+
+
 def test_second_escape_stops_waiting_for_a_busy_worker(ext, rec, scene, room, monkeypatch):
     gate = threading.Event()
     engine = common.FakeEngine(room[1], package=ext.package, gate=gate)

@@ -659,6 +659,36 @@ def test_a_photo_set_stereo_can_be_cancelled():
     assert rec.result.cancelled and len(late) == len(stereo_asks)
 
 
+def test_a_photo_set_stereo_reports_its_progress_before_the_first_fragment():
+    """The photo set's stereo runs before any fragment, so the fragments' updates cannot show it:
+    run(progress=...) is told the loading and then the stereo, each from 0 to 1 in order; a video is
+    not a photo set and reports nothing there."""
+    seq = _two_spot_photo_set(160, 120)
+    told, updates_seen = [], []
+
+    def progress(step: str, fraction: float) -> None:
+        told.append((step, fraction, len(updates_seen)))
+
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="photos"))
+    for update in rec.run(seq, progress=progress):
+        updates_seen.append(update)
+    assert len(updates_seen) == 2 and told and all(seen == 0 for _, _, seen in told)
+    steps = [s for s, _, _ in told]
+    assert steps[0] == "loading the photos" and steps[-1] == "stereo of the photos"
+    assert steps == sorted(steps, key=["loading the photos", "stereo of the photos"].index)
+    for step in set(steps):
+        fractions = [f for s, f, _ in told if s == step]
+        assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
+    stereo = [f for s, f, _ in told if s == "stereo of the photos"]
+    # one report per photo and stage (2 sweeps, 4 fill loops) and the closing 1.0
+    assert stereo[-1] == 1.0 and len(stereo) >= 6 * 6 and stereo[-2] == pytest.approx(1.0), stereo
+    assert len([f for f in stereo if f < 0.5]) >= 6  # not all at the end: the sweeps come first
+    quiet = []
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all"))
+    list(rec.run(seq, progress=lambda s, f: quiet.append(s)))
+    assert quiet == []
+
+
 class _PortraitAmongLandscape(MemorySequence):
     """The two-spot photo set with photos 1 and 4 taken in portrait: the phone turned a quarter turn
     about its lens (the image 120x160 instead of 160x120, same focal length)."""

@@ -243,8 +243,16 @@ def run(args: argparse.Namespace) -> int:
     pipeline_logger.propagate = False
     interrupted = False
     surface_chunks: list = []
+    shown: list = [None]
+
+    def preparing(step: str, fraction: float) -> None:  # before the first fragment (a photo set's stereo)
+        text = f"{step} {100 * fraction:.0f}%"
+        if text != shown[0]:
+            shown[0] = text
+            bar.set_postfix_str(text)
+
     try:
-        for update in reconstructor.run(sequence):
+        for update in reconstructor.run(sequence, progress=preparing):
             if args.save_surface:
                 surface_chunks.append((update.fragment_index, update.surface_points, update.surface_normals,
                                        update.surface_weights))

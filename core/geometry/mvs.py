@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -179,7 +180,8 @@ class MvsResult:
 def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *,
                         device: str = "cpu", max_depth_m: float = 3.0,
                         config: MvsConfig | None = None, previous: list[StereoView] = (),
-                        cancel: Callable[[], bool] | None = None) -> list[np.ndarray]:
+                        cancel: Callable[[], bool] | None = None,
+                        progress: Callable[[float], None] | None = None) -> list[np.ndarray]:
     """Per-keyframe depth from plane-sweep stereo against the other keyframes of the fragment.
 
     colors: HxWx3 uint8 RGB keyframes (one size for all); Ks: their 3x3 intrinsics (pixels);
@@ -190,9 +192,11 @@ def estimate_depth_maps(colors: list[np.ndarray], Ks: list[np.ndarray], poses: l
     the previous fragment, of which the last ``config.previous_keyframes`` are the neighbours of a
     keyframe that has none in its own fragment (a set of photos may turn on the spot for a whole
     fragment). ``cancel()`` is asked before each keyframe's sweeps and planar-fill steps; when it
-    returns True the call raises CancelledError."""
+    returns True the call raises CancelledError. ``progress(fraction)`` is told after each of those
+    steps how much of the work is done (0-1, the stages weighted by their typical cost; from the
+    sweep threads, one call at a time)."""
     return run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, config=config,
-                   previous=previous, cancel=cancel).depth_maps
+                   previous=previous, cancel=cancel, progress=progress).depth_maps
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -595,7 +599,8 @@ def upsample_depth(depth_hw: torch.Tensor, height: int, width: int, rel_tol: flo
 
 def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *, device: str = "cpu",
             max_depth_m: float = 3.0, config: MvsConfig | None = None,
-            previous: list[StereoView] = (), cancel: Callable[[], bool] | None = None) -> MvsResult:
+            previous: list[StereoView] = (), cancel: Callable[[], bool] | None = None,
+            progress: Callable[[float], None] | None = None) -> MvsResult:
     """estimate_depth_maps plus diagnostics (neighbours, wall yaw, per-stage timings)."""
     cfg = config or MvsConfig()
     threads_before = torch.get_num_threads()
@@ -603,7 +608,7 @@ def run_mvs(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarr
         torch.set_num_threads(max(1, int(cfg.torch_threads)))
     try:
         return _run_mvs(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg, previous=previous,
-                        cancel=cancel)
+                        steps=_Steps(cancel, progress))
     finally:
         if torch.get_num_threads() != threads_before:
             torch.set_num_threads(threads_before)
@@ -617,18 +622,57 @@ def _sweep_workers(cfg: MvsConfig, device: torch.device, n_refs: int) -> int:
     return max(1, min(wanted, n_refs))
 
 
-def _check_cancel(cancel: Callable[[], bool] | None) -> None:
-    if cancel is not None and cancel():
-        raise CancelledError("mvs: cancelled")
+def _step_weights(cfg: MvsConfig) -> dict[str, float]:
+    """Rough relative cost of one keyframe's step per stage, for progress: a sweep costs about its
+    number of depth hypotheses (the fine one, on f x f more pixels, a quarter of that per hypothesis
+    step); the four planar-fill loops together about 0.6 fronto sweeps (measured on 36 photos at 640 px,
+    2 CPU cores)."""
+    families = cfg.family_planes * (int(cfg.sweep_horizontal) + 2 * int(cfg.sweep_vertical))
+    weights = {"sweep_fronto": float(cfg.fronto_planes), "sweep_families": float(families),
+               "sweep_fine": 0.25 * cfg.fronto_planes * cfg.fine_scale ** 2 if cfg.fine_scale > 1 else 0.0}
+    if cfg.planar_fill.enabled:
+        loops = ["fill_regions", "fill_propagate", "fill_check"] + (["fill_layout"] if cfg.planar_fill.layout else [])
+        weights.update({loop: 0.6 * cfg.fronto_planes / len(loops) for loop in loops})
+    return weights
 
 
-def _map_refs(fn, refs: list[int], workers: int, cancel: Callable[[], bool] | None = None) -> dict:
+class _Steps:
+    """The stereo's units of work (one keyframe's step of one stage): ``cancel()`` is asked before each
+    (CancelledError), ``progress(fraction done)`` told after each. ``plan(weights)`` sets the stages'
+    relative costs per keyframe; the sweep threads call ``done`` one at a time (a lock)."""
+
+    def __init__(self, cancel: Callable[[], bool] | None = None, progress: Callable[[float], None] | None = None):
+        self.cancel, self.progress = cancel, progress
+        self.weights: dict[str, float] = {}
+        self.total = self.finished = 0.0
+        self._lock = threading.Lock()
+
+    def plan(self, weights: dict[str, float], n_refs: int) -> None:
+        """Stage -> relative cost of one keyframe's step, for ``n_refs`` reference keyframes."""
+        self.weights = dict(weights)
+        self.total = n_refs * sum(self.weights.values())
+
+    def check(self) -> None:
+        if self.cancel is not None and self.cancel():
+            raise CancelledError("mvs: cancelled")
+
+    def done(self, stage: str) -> None:
+        if self.progress is None or self.total <= 0:
+            return
+        with self._lock:
+            self.finished += self.weights.get(stage, 0.0)
+            self.progress(min(1.0, self.finished / self.total))
+
+
+def _map_refs(fn, refs: list[int], workers: int, steps: _Steps, stage: str) -> dict:
     """{r: fn(r)} over the reference keyframes, in `workers` threads (torch and OpenCV release the GIL in
-    their kernels; each call stays on one core as the caller set torch's intra-op threads); ``cancel()``
-    is asked before each call (CancelledError)."""
+    their kernels; each call stays on one core as the caller set torch's intra-op threads); each call is
+    one of ``steps``' units of ``stage``."""
     def checked(r: int):
-        _check_cancel(cancel)
-        return fn(r)
+        steps.check()
+        out = fn(r)
+        steps.done(stage)
+        return out
 
     if workers <= 1:
         return {r: checked(r) for r in refs}
@@ -637,8 +681,9 @@ def _map_refs(fn, refs: list[int], workers: int, cancel: Callable[[], bool] | No
 
 
 def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
-             previous: list[StereoView] = (), cancel: Callable[[], bool] | None = None) -> MvsResult:
+             previous: list[StereoView] = (), steps: _Steps | None = None) -> MvsResult:
     t_start = time.perf_counter()
+    steps = steps or _Steps()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
     Ho, Wo = _working_size(H0, W0, cfg.output_width_px)
@@ -692,6 +737,8 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     timings["prepare"] = time.perf_counter() - t0
     min_d, max_d = float(cfg.min_depth_m), float(max_depth_m)
 
+    steps.plan(_step_weights(cfg), len(refs))
+
     # pass 1: fronto-parallel planes
     t0 = time.perf_counter()
     ones = torch.ones(h * w, device=dev, dtype=dt)
@@ -701,7 +748,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
         fam = _family(ones, cfg.fronto_planes, min_d, max_d, fronto=True)
         return _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d)
 
-    best: dict[int, _Best] = _map_refs(sweep_fronto, refs, workers, cancel)
+    best: dict[int, _Best] = _map_refs(sweep_fronto, refs, workers, steps, "sweep_fronto")
     timings["sweep_fronto"] = time.perf_counter() - t0
 
     # dominant wall direction
@@ -745,7 +792,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             fams = _merge(fams, _sweep_family(fam, {"gray": gray[r]}, srcs[r], cfg, min_d, max_d))
         return best[r] if fams is None else _merge(best[r], fams, cfg.family_cost_margin)
 
-    best = _map_refs(sweep_families, refs, workers, cancel)
+    best = _map_refs(sweep_families, refs, workers, steps, "sweep_families")
     timings["sweep_families"] = time.perf_counter() - t0
 
     # refinement on finer images
@@ -771,7 +818,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
             inv = F.avg_pool2d(inv.reshape(1, 1, hf, wf), f).reshape(-1)  # back to the working grid
             return _Best(1.0 / inv.clamp_min(1e-9), b.cost, b.second, b.border, b.step_inv)
 
-        best = _map_refs(refined, refs, workers, cancel)
+        best = _map_refs(refined, refs, workers, steps, "sweep_fine")
     timings["sweep_fine"] = time.perf_counter() - t0
 
     # filtering
@@ -794,7 +841,7 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
     if cfg.planar_fill.enabled:
         dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
                                          yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
-                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges, cancel)
+                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges, steps)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
@@ -841,15 +888,16 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
                  cfg: PlanarFillConfig, room_planes: tuple = (),
                  lent_depth: dict[int, np.ndarray] | None = None,
                  ceiling_cfg: CeilingEdgeConfig | None = None,
-                 cancel: Callable[[], bool] | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+                 steps: _Steps | None = None) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
     """Planar fills of every reference keyframe (core/geometry/mvs_planar.py): region planes from their
     rims with normals snapped to the dominant directions (when the wall yaw is not trusted, i.e. came
     from the stereo normals, it is first re-estimated from the vertical region planes), planes
     propagated across shared edges, then the fragment's room-bounding planes (core/geometry/mvs_layout.py)
     in what is left; each fill checked against the stereo neighbours (photometric, free space of their
     stereo depth), then against their filled maps. ``lent_depth``: the depth of neighbours lent by the
-    previous fragment (the maps it gave them), by index. ``cancel()`` is asked before each keyframe's
-    step (CancelledError)."""
+    previous fragment (the maps it gave them), by index. Each keyframe's step of each loop is one of
+    ``steps``' units (cancel asked before, progress told after)."""
+    steps = steps or _Steps()
     used = sorted({i for r in refs for i in [r, *neighbours[r]]})
     rgb = {i: cv2.resize(np.ascontiguousarray(colors[i]), (w, h), interpolation=cv2.INTER_AREA)
            if colors[i].shape[:2] != (h, w) else np.ascontiguousarray(colors[i]) for i in used}
@@ -867,7 +915,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
     fills, stats, labels, views = {}, {}, {}, {}
     axes_w = _dominant_axes_world(yaw_deg if yaw_trusted else None)
     for r in refs:  # region planes (without a trusted wall direction only horizontal normals snap)
-        _check_cancel(cancel)
+        steps.check()
         views[r] = views_of(r, sparse)
         for view in views[r]:
             view.gain = colour_gain(rgb_f[r], sparse[r], rays_np[r], view, h, w)
@@ -876,6 +924,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         fills[r], stats[r] = propose_fills(sparse[r], rgb[r], rays_np[r], views[r], cfg, min_depth_m=min_d,
                                            max_depth_m=max_d, up_cam=R.T @ up_w, axes_cam=axes_w @ R,
                                            seed=r, labels=labels[r])
+        steps.done("fill_regions")
     fill_yaw = yaw_deg
     if not yaw_trusted:
         normals = [poses[r][:3, :3] @ f.normal_cam for r in refs for f in fills[r]]
@@ -885,7 +934,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         fill_yaw = from_fills if from_fills is not None else yaw_deg
     axes_w = _dominant_axes_world(fill_yaw)
     for r in refs:  # snap, then propagate across the regions' shared edges
-        _check_cancel(cancel)
+        steps.check()
         R = poses[r][:3, :3]
         axes_cam = axes_w @ R
         fills[r] = [snap_fill(f, rays_np[r], axes_cam, cfg, min_d, max_d) for f in fills[r]]
@@ -894,6 +943,7 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         fills[r] += more
         stats[r].update(st)
         stats[r]["wall_yaw_deg"] = fill_yaw
+        steps.done("fill_propagate")
     if cfg.layout:  # the room's bounding planes over the whole fragment fill what is left
         pts = []
         for r in refs:
@@ -906,17 +956,19 @@ def _planar_fill(colors, sparse: dict[int, np.ndarray], neighbours: list[list[in
         if ceiling_cfg is not None and ceiling_cfg.enabled and not any(n_w[2] < -0.9 for n_w, _ in room):
             room += _ceiling_from_edges(room, colors, sparse, fills, refs, Ks_w, poses, rays_np, w, ceiling_cfg)
         for r in refs:
-            _check_cancel(cancel)
+            steps.check()
             more, st = layout_fills(sparse[r], labels[r], fills[r], rgb[r], rays_np[r], views[r], poses[r], room,
                                     cfg, min_depth_m=min_d, max_depth_m=max_d, second=tuple(range(n_found, len(room))))
             fills[r] += more
             stats[r].update(st)
+            steps.done("fill_layout")
     first = {r: apply_fills(sparse[r], fills[r]) for r in refs}
     dense = {}
     for r in refs:
-        _check_cancel(cancel)
+        steps.check()
         kept = cross_check_fills(fills[r], rays_np[r], views_of(r, first), h, w, cfg)
         stats[r]["cross_checked"] = len(kept)
         dense[r] = apply_fills(sparse[r], kept)
         stats[r]["filled_px"] = int(((dense[r] > 0) & (sparse[r] <= 0)).sum())
+        steps.done("fill_check")
     return dense, stats
