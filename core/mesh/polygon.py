@@ -7,7 +7,19 @@ the left of every edge.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+def _next(r: np.ndarray) -> np.ndarray:
+    """Each vertex's successor (np.roll(r, -1, axis=0) without its overhead on short rings)."""
+    return np.concatenate((r[1:], r[:1]))
+
+
+def _prev(r: np.ndarray) -> np.ndarray:
+    """Each vertex's predecessor (np.roll(r, 1, axis=0))."""
+    return np.concatenate((r[-1:], r[:-1]))
 
 
 def signed_area(ring: np.ndarray) -> float:
@@ -16,7 +28,7 @@ def signed_area(ring: np.ndarray) -> float:
     if len(r) < 3:
         return 0.0
     x, y = r[:, 0], r[:, 1]
-    return float(0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)))
+    return float(0.5 * (np.dot(x, _next(y)) - np.dot(_next(x), y)))
 
 
 def oriented(ring: np.ndarray, ccw: bool) -> np.ndarray:
@@ -37,15 +49,13 @@ def clean_ring(ring: np.ndarray, min_edge_m: float = 1e-6, collinear_sin: float 
     changed = True
     while changed and len(r) >= 3:
         changed = False
-        nxt = np.roll(r, -1, axis=0)
+        nxt = _next(r)
         keep = np.linalg.norm(nxt - r, axis=1) > min_edge_m
         if not keep.all():
             r = r[keep]
             changed = True
             continue
-        prev = np.roll(r, 1, axis=0)
-        nxt = np.roll(r, -1, axis=0)
-        a, b = r - prev, nxt - r
+        a, b = r - _prev(r), _next(r) - r
         la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
         cross = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / (la * lb)
         dot = (a * b).sum(1)
@@ -59,7 +69,7 @@ def clean_ring(ring: np.ndarray, min_edge_m: float = 1e-6, collinear_sin: float 
 
 def _segments(ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     r = np.asarray(ring, float)
-    return r, np.roll(r, -1, axis=0)
+    return r, _next(r)
 
 
 def segments_intersect(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray,
@@ -131,13 +141,15 @@ def distance_to_rings(points: np.ndarray, rings: list[np.ndarray]) -> np.ndarray
     """Distance from each point to the nearest edge of any ring, (N,) metres."""
     p = np.asarray(points, float).reshape(-1, 2)
     best = np.full(len(p), np.inf)
-    for ring in rings:
+    px, py = p[:, 0:1], p[:, 1:2]
+    for ring in rings:  # per coordinate, (N, S) arrays: no (N, S, 2) temporaries
         a, b = _segments(ring)
         ab = b - a
         L2 = np.maximum((ab ** 2).sum(1), 1e-18)
-        t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / L2[None], 0, 1)
-        closest = a[None] + t[..., None] * ab[None]
-        best = np.minimum(best, np.linalg.norm(p[:, None, :] - closest, axis=-1).min(axis=1))
+        ax, ay, abx, aby = a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]
+        t = np.clip(((px - ax) * abx + (py - ay) * aby) / L2, 0, 1)
+        ex, ey = px - (ax + t * abx), py - (ay + t * aby)
+        best = np.minimum(best, np.sqrt((ex * ex + ey * ey).min(axis=1)))
     return best
 
 
@@ -166,10 +178,11 @@ def polygon_is_valid(outer: np.ndarray, holes: list[np.ndarray]) -> bool:
 def line_intersection(p: np.ndarray, d: np.ndarray, q: np.ndarray, e: np.ndarray,
                       min_sin: float = 1e-9) -> np.ndarray | None:
     """Intersection of lines p + s d and q + t e, or None when (nearly) parallel."""
-    cross = d[0] * e[1] - d[1] * e[0]
-    if abs(cross) < min_sin * np.linalg.norm(d) * np.linalg.norm(e):
+    dx, dy, ex, ey = float(d[0]), float(d[1]), float(e[0]), float(e[1])  # plain floats: called per vertex
+    cross = dx * ey - dy * ex
+    if abs(cross) < min_sin * math.hypot(dx, dy) * math.hypot(ex, ey):
         return None
-    s = ((q[0] - p[0]) * e[1] - (q[1] - p[1]) * e[0]) / cross
+    s = ((q[0] - p[0]) * ey - (q[1] - p[1]) * ex) / cross
     return p + s * d
 
 
