@@ -114,7 +114,8 @@ class EdgeRefineConfig:
     #: ceiling (0 = off); it moves when the strongest step is inside that range, at least
     #: ceiling_min_contrast, ceiling_min_ratio times the median step over the range (a textured wall has
     #: steps everywhere) and ceiling_min_gain times the step at the current height; the walls are then
-    #: refined again against the moved ceiling
+    #: refined again against the moved ceiling. When the sum shows no clear step, the same tests pick each
+    #: textured wall's own step, and those walls vote (core.detect.edge_refine.textured_walls_vote)
     ceiling_search_m: float = 0.15
     ceiling_min_contrast: float = 25.0
     ceiling_min_ratio: float = 4.0

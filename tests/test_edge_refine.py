@@ -151,3 +151,63 @@ def test_a_ceiling_a_few_centimetres_off_moves_to_the_walls_top_edge(lift_m):
     planes[2] = fragment_plane_on(ceiling, 0.0, rng)
     (_, _, same), (_, _, report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
     assert same is planes[2] and report.shift_m == 0.0
+
+
+def _striped(quad, band_m: float):
+    """The quad with horizontal bands of two colours band_m high: a wall with a colour step at every
+    height."""
+    import dataclasses
+
+    h, w = quad.texture.shape[:2]
+    up_is_v = abs(quad.v_axis[2]) > 0.9
+    n, size = (h, quad.size_v) if up_is_v else (w, quad.size_u)
+    band = (np.arange(n) / n * size / band_m).astype(int) % 2
+    colour = np.where(band[:, None] == 1, np.array([200, 190, 170]), np.array([70, 80, 90])).astype(np.uint8)
+    texture = colour[:, None, :] if up_is_v else colour[None, :, :]
+    return dataclasses.replace(quad, texture=np.ascontiguousarray(np.broadcast_to(texture, (h, w, 3))))
+
+
+def test_walls_that_rest_on_their_texture_vote_for_the_ceiling_when_striped_walls_hide_its_edge():
+    """Side walls striped every 6 cm have steps at every height, so the walls' summed top-edge curve
+    shows no clear step and a ceiling 6 cm too low stays. The back wall's offset rests on its own
+    texture (the caller's skip): its own curve has a clear step at the true height, and it wins."""
+    quads = room_scene(seed=3, size=(4.0, 5.0, 2.5), table=False, textureless_walls=False)
+    sides = (_face(quads, 0, 1.0, 0.0), _face(quads, 0, -1.0, 4.0))
+    quads = [_striped(q, 0.06) if any(q is s for s in sides) else q for q in quads]
+    back, left, right = _face(quads, 1, -1.0, 5.0), _face(quads, 0, 1.0, 0.0), _face(quads, 0, -1.0, 4.0)
+    floor, ceiling = _face(quads, 2, 1.0, 0.0), _face(quads, 2, -1.0, 2.5)
+    views = _far_views(quads, 3.5)
+    rng = np.random.default_rng(3)
+    planes = [fragment_plane_on(q, 0.0, rng) for q in (back, left, right, floor)] + \
+        [fragment_plane_on(ceiling, 0.06, rng)]                       # 6 cm below the true 2.5 m
+    (*_, stays), (*_, report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
+    assert stays is planes[4] and report.shift_m == 0.0
+    (*_, moved), (*_, report) = refine_wall_offsets(planes, views, EdgeRefineConfig(),
+                                                   skip=[True, True, True, False, False])
+    assert abs(float(np.median(moved.points[:, 2])) - 2.5) < 0.015, report
+
+
+def test_textured_walls_vote_takes_the_weighted_median_of_clear_steps():
+    from planarrecon_blender.core.detect.edge_refine import textured_walls_vote
+
+    config = EdgeRefineConfig()
+    heights = 2.4 + 0.01 * np.arange(31)                             # current height 2.55 at index 15
+    count = np.full(31, 5.0)
+
+    def wall(peak: int, contrast: float, base: float = 10.0):
+        c = np.full(31, base)
+        c[peak] = contrast
+        return c * count, count
+
+    big, small, noisy = wall(20, 90.0), wall(8, 80.0), wall(3, 30.0, base=20.0)   # noisy: 1.5 x its median
+    # the big wall's vote outweighs the small one's; the noisy one does not vote
+    assert textured_walls_vote(heights, [big, small, noisy], [5000, 1000, 9000], 15, config) == pytest.approx(2.6)
+    assert textured_walls_vote(heights, [big, small], [1000, 5000], 15, config) == pytest.approx(2.48)
+    assert textured_walls_vote(heights, [noisy], [9000], 15, config) is None
+    # a step at the end of the range, or too weak, does not vote
+    assert textured_walls_vote(heights, [wall(30, 90.0)], [5000], 15, config) is None
+    assert textured_walls_vote(heights, [wall(20, 20.0, base=2.0)], [5000], 15, config) is None
+    # at the current height the textured walls together show nearly as strong a step: no move
+    at_current = wall(15, 100.0, base=40.0)                            # 2.5 x its median: no vote of its own
+    assert textured_walls_vote(heights, [big, at_current], [5000, 5000], 15, config) is None
+    assert textured_walls_vote(heights, [big, wall(15, 30.0, base=20.0)], [5000, 5000], 15, config) == pytest.approx(2.6)

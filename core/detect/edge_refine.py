@@ -28,7 +28,11 @@ where those edges, projected into the fragment's keyframes, show the strongest c
    off, which moves a far wall by ten or more through its ceiling edge (the edge's height error times
    the wall's distance over its height above the camera). So after the walls, the ceiling is moved
    to the height where the walls' top edges, at their refined offsets, show the strongest colour step
-   (``refine_ceiling_height``), and when it moves the walls are refined again against it.
+   (``refine_ceiling_height``), and when it moves the walls are refined again against it. A textured
+   wall has colour steps at many heights, which can hide the top edge in the walls' sum; but its offset
+   rests on its own texture, while a uniform wall's comes from these edges (and so from the ceiling's
+   height). So when the sum shows no clear step, each textured wall with a clear step of its own votes
+   for that height (``textured_walls_vote``).
 
 Only walls without photometric evidence are tried (the caller's ``skip``). Planes are
 ``normal . x + offset = 0`` with the normal on the observed side, world metres, z up; poses
@@ -253,39 +257,98 @@ def refine_wall(plane: FragmentPlane, floor_z_m: float | None, ceiling_z_m: floa
     return moved, report
 
 
-def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views: list[GrayViews],
-                          config: EdgeRefineConfig) -> float | None:
-    """The ceiling's height (world z, metres) within +-ceiling_search_m of ``ceiling_z_m`` where the top
-    edges of ``walls`` show the strongest colour step (sum over RGB of the median step across each
-    wall's line, averaged over the walls and keyframes that see it), or None when that step is not clear
-    (see EdgeRefineConfig) or nothing sees the lines."""
-    if config.ceiling_search_m <= 0 or not walls:
-        return None
-    heights = ceiling_z_m + np.arange(-config.ceiling_search_m, config.ceiling_search_m + 1e-9, config.step_m)
-    total = np.zeros(len(heights))
-    count = np.zeros(len(heights))
+def _top_edge_curves(walls: list[FragmentPlane], heights_m: np.ndarray, views: list[GrayViews],
+                     config: EdgeRefineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per wall, (summed contrast (Z,), keyframes counted (Z,)) of its top edge at each height (world z,
+    metres; mvs_ceiling.wall_line_contrast in every keyframe)."""
     rgb_views = [np.stack([v.images[i] for v in views], -1) for i in range(len(views[0].images))]
+    curves = []
     for wall in walls:
         n = np.asarray(wall.normal, np.float64)
         pts = np.asarray(wall.points, np.float64)
+        total, count = np.zeros(len(heights_m)), np.zeros(len(heights_m))
         for i, rgb in enumerate(rgb_views):
-            res = wall_line_contrast(rgb, views[0].K[i], views[0].c2w[i], n, float(wall.offset), pts, heights,
+            res = wall_line_contrast(rgb, views[0].K[i], views[0].c2w[i], n, float(wall.offset), pts, heights_m,
                                      line_step_m=config.line_step_m, min_samples=config.min_samples,
                                      edge_offset_px=config.edge_offset_px)
             if res is not None:
                 total += res[0]
                 count += res[1]
+        curves.append((total, count))
+    return curves
+
+
+def _clear_peak(contrast: np.ndarray, counted: np.ndarray, k0: int, config: EdgeRefineConfig) -> int | None:
+    """Index of the strongest step of a top-edge contrast curve when it is clear (inside the range, at
+    least ceiling_min_contrast and ceiling_min_ratio times the curve's median), else None; and, when
+    k0 >= 0, at least ceiling_min_gain times the step at index k0 (the current height)."""
+    if not counted.any():
+        return None
+    k = int(np.argmax(contrast))
+    typical = float(np.median(contrast[counted]))
+    if not (0 < k < len(contrast) - 1 and contrast[k] >= config.ceiling_min_contrast
+            and contrast[k] >= config.ceiling_min_ratio * typical):
+        return None
+    if k0 >= 0 and contrast[k] < config.ceiling_min_gain * contrast[k0]:
+        return None
+    return k
+
+
+def textured_walls_vote(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np.ndarray]], n_points: list[int],
+                        k0: int, config: EdgeRefineConfig) -> float | None:
+    """The ceiling's height from the top edges of walls whose offsets rest on their own texture (the
+    photometric refinement), or None.
+
+    A uniform wall's offset comes from these very edges (and so from the ceiling's height: the two
+    trade off along the line of sight), while a textured wall's does not; but a textured wall has steps
+    everywhere, which hide its top edge in the sum over all walls. So each textured wall whose own curve
+    has a clear step (the tests of the sum, ``_clear_peak``) votes for that height, weighted by the
+    step's contrast times the wall's points; the weighted median wins when the textured walls' summed
+    curve there is at least ceiling_min_gain times that at the current height (index k0)."""
+    votes, weights = [], []
+    for (total, count), n in zip(curves, n_points):
+        counted = count > 0
+        k = _clear_peak(total / np.maximum(count, 1), counted, -1, config)
+        if k is not None:
+            votes.append(float(heights_m[k]))
+            weights.append(float(total[k] / count[k]) * n)
+    if not votes:
+        return None
+    order = np.argsort(votes)
+    cum = np.cumsum(np.asarray(weights)[order])
+    height = float(np.asarray(votes)[order][int(np.searchsorted(cum, 0.5 * cum[-1]))])
+    total = sum(t for t, _ in curves)
+    count = sum(c for _, c in curves)
+    summed = total / np.maximum(count, 1)
+    k = int(np.argmin(np.abs(heights_m - height)))
+    return height if summed[k] >= config.ceiling_min_gain * summed[k0] else None
+
+
+def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views: list[GrayViews],
+                          config: EdgeRefineConfig, textured: list[bool] | None = None) -> float | None:
+    """The ceiling's height (world z, metres) within +-ceiling_search_m of ``ceiling_z_m`` where the top
+    edges of ``walls`` show the strongest colour step (sum over RGB of the median step across each
+    wall's line, averaged over the walls and keyframes that see it), or None when that step is not clear
+    (see EdgeRefineConfig) or nothing sees the lines. ``textured``: per wall, True when its offset
+    rests on its own texture; when the sum shows no clear step, those walls vote
+    (``textured_walls_vote``)."""
+    if config.ceiling_search_m <= 0 or not walls:
+        return None
+    heights = ceiling_z_m + np.arange(-config.ceiling_search_m, config.ceiling_search_m + 1e-9, config.step_m)
+    curves = _top_edge_curves(walls, heights, views, config)
+    total = sum(t for t, _ in curves)
+    count = sum(c for _, c in curves)
     if not count.any():
         return None
-    contrast = total / np.maximum(count, 1)
-    k = int(np.argmax(contrast))
     k0 = int(np.argmin(np.abs(heights - ceiling_z_m)))
-    typical = float(np.median(contrast[count > 0]))
-    if not (0 < k < len(heights) - 1 and contrast[k] >= config.ceiling_min_contrast
-            and contrast[k] >= config.ceiling_min_ratio * typical
-            and contrast[k] >= config.ceiling_min_gain * contrast[k0]):
+    k = _clear_peak(total / np.maximum(count, 1), count > 0, k0, config)
+    if k is not None:
+        return float(heights[k])
+    if textured is None or not any(textured):
         return None
-    return float(heights[k])
+    chosen = [i for i, t in enumerate(textured) if t]
+    return textured_walls_vote(heights, [curves[i] for i in chosen], [len(walls[i].points) for i in chosen],
+                               k0, config)
 
 
 def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], config: EdgeRefineConfig,
@@ -300,7 +363,8 @@ def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], con
     out, report = _refined_walls(planes, floor_z, ceiling_z, views, config, skip)
     if ceiling is None:
         return out, report
-    height = refine_ceiling_height([p for p in out if _is_wall(p, config)], ceiling_z, views, config)
+    walls = [(p, bool(skip is not None and skip[i])) for i, p in enumerate(out) if _is_wall(p, config)]
+    height = refine_ceiling_height([p for p, _ in walls], ceiling_z, views, config, [t for _, t in walls])
     if height is None or abs(height - ceiling_z) < 0.5 * config.step_m:
         return out, report
     i = next(k for k, p in enumerate(planes) if p is ceiling)
