@@ -186,6 +186,18 @@ def line_intersection(p: np.ndarray, d: np.ndarray, q: np.ndarray, e: np.ndarray
     return p + s * d
 
 
+def consecutive_intersections(points: np.ndarray, dirs: np.ndarray, min_sin: float = 1e-9) -> np.ndarray | None:
+    """Vertex k of a closed ring of lines (point, direction): the intersection of line k - 1 and line k,
+    (M, 2); None when any two consecutive lines are (nearly) parallel. line_intersection for all at once."""
+    p, d = _prev(points), _prev(dirs)
+    q, e = points, dirs
+    cross = d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0]
+    if np.any(np.abs(cross) < min_sin * np.hypot(d[:, 0], d[:, 1]) * np.hypot(e[:, 0], e[:, 1])):
+        return None
+    s = ((q[:, 0] - p[:, 0]) * e[:, 1] - (q[:, 1] - p[:, 1]) * e[:, 0]) / cross
+    return p + s[:, None] * d
+
+
 def offset_ring(ring: np.ndarray, distance_m: float, max_miter: float = 3.0) -> np.ndarray:
     """Move every edge by ``distance_m`` to its right (outwards of the region for the CCW-outer /
     CW-hole convention) and re-join neighbours at their intersection (mitre, capped at

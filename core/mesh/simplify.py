@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .polygon import clean_ring, distance_to_rings, line_intersection, ring_is_simple, signed_area
+from .polygon import clean_ring, consecutive_intersections, distance_to_rings, ring_is_simple, signed_area
 
 
 def douglas_peucker_closed(ring: np.ndarray, tolerance_m: float) -> np.ndarray:
@@ -176,13 +176,10 @@ def _join(lines: list[dict], tolerance_m: float, tol_ang: float, sign: float):
             break
         if changed:
             continue
-        verts = []
-        for s in range(m):
-            a, b = lines[s - 1], lines[s]
-            verts.append(line_intersection(a["point"], a["dir"], b["point"], b["dir"], min_sin=1e-3))
-        if any(v is None for v in verts):
+        verts = consecutive_intersections(np.array([line["point"] for line in lines], float),
+                                          np.array([line["dir"] for line in lines], float), min_sin=1e-3)
+        if verts is None:
             return None, lines, None
-        verts = np.array(verts)
         # an edge whose direction flipped has collapsed: drop its line and re-join the neighbours
         edge = np.roll(verts, -1, axis=0) - verts
         flipped = [s for s in range(m) if edge[s] @ lines[s]["dir"] <= 1e-9]
