@@ -624,9 +624,9 @@ def _sweep_workers(cfg: MvsConfig, device: torch.device, n_refs: int) -> int:
 
 def _step_weights(cfg: MvsConfig) -> dict[str, float]:
     """Rough relative cost of one keyframe's step per stage, for progress: a sweep costs about its
-    number of depth hypotheses (the fine one, on f x f more pixels, a quarter of that per hypothesis
-    step); the four planar-fill loops together about 0.6 fronto sweeps (measured on 36 photos at 640 px,
-    2 CPU cores)."""
+    number of depth hypotheses (measured: fronto and families on 36 photos at 640 px, 2 CPU cores);
+    the four planar-fill loops together about 0.6 fronto sweeps (same run). The fine refinement's
+    weight is a guess (it is off by default): a quarter of a fronto sweep per f x f more pixels."""
     families = cfg.family_planes * (int(cfg.sweep_horizontal) + 2 * int(cfg.sweep_vertical))
     weights = {"sweep_fronto": float(cfg.fronto_planes), "sweep_families": float(families),
                "sweep_fine": 0.25 * cfg.fronto_planes * cfg.fine_scale ** 2 if cfg.fine_scale > 1 else 0.0}
