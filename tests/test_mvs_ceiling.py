@@ -92,6 +92,30 @@ def test_furniture_tops_near_eye_height_are_not_searched():
         is not None
 
 
+def test_walls_that_agree_give_the_ceiling_the_average_misses():
+    """A furniture front 3 m away that the layout took for a wall (its "top edge" at 2.40 m projects onto
+    the far wall's real top edge) is counted in every keyframe and pulls the average over all walls at
+    the ceiling's 2.70 m below the contrast needed (raised here to 60 so that one such front is
+    enough). The three real walls' own curves agree on 2.70 m, and that wins; the front with a single
+    real wall gives no ceiling (two walls, two heights)."""
+    images, Ks, poses, points = _scene(2.70, (215, 215, 215))
+    xs, zs = np.meshgrid(np.linspace(-1.0, 1.0, 20), np.linspace(0.1, 1.0, 10))
+    front = np.stack([xs.ravel(), np.full(xs.size, 3.0), zs.ravel()], 1)
+    for i in points:
+        points[i] = np.concatenate([points[i], front])
+    phantom = (np.array([0.0, -1.0, 0.0]), 3.0)
+    cfg = CeilingEdgeConfig(min_contrast=60.0)
+
+    height, stats = ceiling_from_wall_tops(WALLS + [phantom], images, Ks, poses, points, cfg)
+    assert stats["ceiling_contrast"] < 60.0, stats     # the average alone has no clear peak
+    assert stats["ceiling_agreeing_walls"], stats
+    assert height is not None and abs(height - 2.70) < 0.02, (height, stats)
+
+    assert ceiling_from_wall_tops(WALLS[:1] + [phantom], images, Ks, poses, points, cfg)[0] is None
+    assert ceiling_from_wall_tops(WALLS + [phantom], images, Ks, poses, points,
+                                  CeilingEdgeConfig(min_contrast=60.0, min_agreeing=99))[0] is None
+
+
 def test_layout_fills_the_ceiling_strip_after_the_walls():
     """A far wall and the ceiling strip above it, one hole of one uniform region with no depth but a
     floor line: the wall takes the wall part (its rim: the floor's depths at its foot). The ceiling part's

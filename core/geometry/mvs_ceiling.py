@@ -13,6 +13,9 @@ ceiling is the highest height with a clear step (a local maximum of the curve, o
 and well above the curve's typical level): the tops of windows that span much of a wall are clear
 steps too, but lower. The search starts well above the cameras, held at eye height, so that the tops
 of doors and of furniture seen against a wall (a bookshelf, 1.8-2.1 m) do not pass for the ceiling.
+When the average has no clear step (a furniture front the layout took for a wall, seen in many
+keyframes, dilutes it), walls whose own curves step clearly at one height, two of them at least, give
+the ceiling.
 
 Units: metres, world z up; poses camera-to-world with OpenCV camera axes; pixel centres at +0.5.
 """
@@ -51,6 +54,11 @@ class CeilingEdgeConfig:
     #: the peak: at least min_contrast, and min_ratio times the median of the curve
     min_contrast: float = 25.0
     min_ratio: float = 5.0
+    #: when the average over all walls has no clear peak: walls whose own curves (over their keyframes)
+    #: peak clearly (the same two tests) at heights within agree_m of each other, at least min_agreeing
+    #: of them, give the ceiling
+    agree_m: float = 0.03
+    min_agreeing: int = 2
 
 
 def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.ndarray, offset_w: float,
@@ -115,14 +123,14 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
         return None, stats
     cam_top = max(float(p[2, 3]) for p in poses.values())
     heights = np.arange(cam_top + cfg.min_above_camera_m, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
-    total = np.zeros(len(heights))
-    count = np.zeros(len(heights))
+    wall_total = np.zeros((len(walls_w), len(heights)))
+    wall_count = np.zeros((len(walls_w), len(heights)))
     for r, pose in poses.items():
         pts = points_w.get(r)
         if pts is None or len(pts) == 0:
             continue
         dist = np.linalg.norm(pts - pose[:3, 3], axis=1)
-        for n_w, d_w in walls_w:
+        for i, (n_w, d_w) in enumerate(walls_w):
             on = np.abs(pts @ n_w + d_w) <= cfg.wall_rel_tol * dist
             if on.sum() < cfg.min_wall_px:
                 continue
@@ -130,20 +138,60 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
                                      min_samples=cfg.min_samples, edge_offset_px=cfg.edge_offset_px)
             if res is None:
                 continue
-            total += res[0]
-            count += res[1]
+            wall_total[i] += res[0]
+            wall_count[i] += res[1]
             stats["ceiling_walls"] += 1
+    total, count = wall_total.sum(0), wall_count.sum(0)
     if not count.any():
         return None, stats
+    k, contrast_k, ratio_k = _highest_clear_peak(total, count, cfg)
+    stats.update(ceiling_contrast=contrast_k, ceiling_ratio=ratio_k)
+    if k is None:
+        height = _agreeing_walls_height(heights, wall_total, wall_count, cfg)
+        stats["ceiling_agreeing_walls"] = height is not None
+        return height, stats
+    return float(heights[k]), stats
+
+
+def _highest_clear_peak(total: np.ndarray, count: np.ndarray, cfg: CeilingEdgeConfig
+                        ) -> tuple[int | None, float, float]:
+    """(index of the highest clear peak of the averaged contrast total / count, or None; the contrast
+    there, or at the maximum when there is none; its ratio to the curve's median). Clear: a local maximum
+    of at least cfg.min_contrast and cfg.min_ratio times the median. The highest: window and door tops
+    spanning much of a wall are strong edges too, but below the ceiling (above the ceiling's line the
+    walls' lines fall on the ceiling itself)."""
     contrast = total / np.maximum(count, 1)
     typical = float(np.median(contrast[count > 0]))
-    # the highest clear peak: window and door tops spanning much of a wall are strong edges too, but
-    # below the ceiling (above the ceiling's line the walls' lines fall on the ceiling itself)
-    inner = np.arange(1, len(heights) - 1)
+    inner = np.arange(1, len(contrast) - 1)
     peak = (contrast[inner] >= contrast[inner - 1]) & (contrast[inner] >= contrast[inner + 1]) \
         & (contrast[inner] >= max(cfg.min_contrast, cfg.min_ratio * typical))
     k = int(inner[peak].max()) if peak.any() else int(np.argmax(contrast))
-    stats.update(ceiling_contrast=float(contrast[k]), ceiling_ratio=float(contrast[k] / max(typical, 1.0)))
-    if not peak.any():
-        return None, stats
-    return float(heights[k]), stats
+    found = k if peak.any() else None
+    return found, float(contrast[k]), float(contrast[k] / max(typical, 1.0))
+
+
+def _agreeing_walls_height(heights_m: np.ndarray, wall_total: np.ndarray, wall_count: np.ndarray,
+                           cfg: CeilingEdgeConfig) -> float | None:
+    """The ceiling's height where at least cfg.min_agreeing walls' own curves (wall_total / wall_count,
+    (walls, Z), over the keyframes that see each wall) have their highest clear peaks within cfg.agree_m
+    of each other, or None. The highest such group wins, at the peak of its walls' summed curve.
+
+    The average over all walls is dragged down by a wall whose line runs elsewhere: a furniture front
+    the layout took for a far wall projects its "top edge" onto the room's true edges at a wrong height
+    in each keyframe, and keyframes that see it many times outweigh the real walls. Two walls whose top
+    edges agree on a height on their own are hard to fool that way."""
+    peaks = {}  # wall index -> index of its highest clear peak
+    for i, (total, count) in enumerate(zip(wall_total, wall_count)):
+        k = _highest_clear_peak(total, count, cfg)[0] if count.any() else None
+        if k is not None:
+            peaks[i] = k
+    window = max(int(round(cfg.agree_m / cfg.step_m)), 0)
+    for k in sorted(set(peaks.values()), reverse=True):
+        agreeing = [i for i, kp in peaks.items() if abs(kp - k) <= window]
+        if len(agreeing) >= cfg.min_agreeing:
+            break
+    else:
+        return None
+    summed = wall_total[agreeing].sum(0) / np.maximum(wall_count[agreeing].sum(0), 1)
+    lo, hi = max(k - window, 0), min(k + window, len(heights_m) - 1)
+    return float(heights_m[lo + int(np.argmax(summed[lo:hi + 1]))])
