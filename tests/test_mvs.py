@@ -482,40 +482,6 @@ def test_layout_takes_the_farthest_planes_beyond_the_cameras():
     assert got == sorted([((0.0, 0.0, 1.0), 0.0), ((-1.0, -0.0, -0.0), 3.0)])
 
 
-def test_layout_bound_that_hides_stereo_points_is_no_bound():
-    """A fragment that filled only a cabinet front (x = 2) in one direction, but whose stereo saw points
-    spread beyond it (x = 2.5-4.5: things on and in front of the far wall, too few at any one depth to
-    be a candidate themselves): as many such points as a bound needs weight (300 here) mean the front
-    is not the room's bound, and that side has none; fewer keep it."""
-    from planarrecon_blender.core.geometry import mvs_layout as layout
-    from planarrecon_blender.core.geometry.mvs_planar import Fill, PlanarFillConfig
-
-    pose = np.eye(4)
-    pose[:3, 3] = [0.0, 0.0, 1.5]
-    px = np.arange(1000)
-
-    def fill(n_w, coord):
-        n_w = np.asarray(n_w, float)
-        return Fill(px, np.ones(1000, np.float32), n_w, float(-(coord - n_w @ pose[:3, 3])))
-
-    fills = {0: [fill([0, 0, 1], 0.0), fill([1, 0, 0], 2.0)]}
-    axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    rng = np.random.default_rng(0)
-
-    def seen_beyond(n):
-        return np.stack([rng.uniform(2.5, 4.5, n), rng.uniform(-1, 1, n), rng.uniform(0.2, 2.0, n)], 1)
-
-    def walls(points_w):
-        planes = layout.layout_planes(fills, {0: pose}, axes, 20000, PlanarFillConfig(), points_w=points_w)
-        assert any(np.allclose(n, [0, 0, 1]) for n, _ in planes)  # the floor stays
-        return [d for n, d in planes if np.allclose(n, [-1, 0, 0])]
-
-    assert walls(seen_beyond(200)) == [2.0]
-    assert walls(seen_beyond(400)) == []
-    in_front = seen_beyond(400) - [1.5, 0.0, 0.0]   # x 1.0-3.0: the ~140 beyond 2.3 are too few
-    assert walls(in_front) == [2.0]
-
-
 def test_wall_yaw_from_lines_follows_a_turned_world():
     """Uniform room surfaces (their edges are the straight lines) and a textured table; the world turned
     by 25 degrees turns the estimate with it. Noise textures alone give no direction (None)."""

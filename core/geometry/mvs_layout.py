@@ -8,9 +8,7 @@ by offset, together with the room's planes the map already holds (walls, floors 
 fragments: a wall this fragment sees too little of to fill stays where it was found); per direction
 (+ and - of each axis) the room's bounding plane is the farthest cluster of some weight beyond all
 cameras (the floor below them, the ceiling above, walls at least a margin away; furniture fronts and
-tops, parallel to them, stand nearer), unless it hides stereo points seen through it (then the
-fragment saw too little of the room's bound on that side, and a furniture front is the farthest
-cluster: no bound there). Seen from inside a
+tops, parallel to them, stand nearer). Seen from inside a
 box-like room, the visible room surface along a ray is the nearest bounding plane it meets; that depth
 fills the remaining holes of the uniform regions, one connected hole at a time, where
   - the depths around and in the hole support it: some lie on it, few behind it (a room surface hides
@@ -57,14 +55,6 @@ def _point_peaks(coords: np.ndarray, bin_m: float, min_count: float) -> list[tup
             sel = np.abs(idx - b) <= 1
             peaks.append((float(coords[sel].mean()), float(near[b])))
     return peaks
-
-
-def _hidden_points(coords_m: np.ndarray, bound_m: float, side: int, cfg: PlanarFillConfig) -> int:
-    """How many stereo points (their coordinates along the bound's axis, metres) lie beyond a candidate
-    bound at bound_m, on its far side (side +1: greater), by more than cfg.layout_hidden_margin_m. Every
-    camera is on the near side, so each such point was seen through the plane."""
-    beyond = coords_m - bound_m if side > 0 else bound_m - coords_m
-    return int((beyond > cfg.layout_hidden_margin_m).sum())
 
 
 def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], axes_w: np.ndarray,
@@ -128,8 +118,6 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
                 continue
             # the farthest: furniture fronts and tops stand inside the room, parallel to its walls and floor
             coord = max(cand) if side > 0 else min(cand)
-            if points_w is not None and _hidden_points(points_w @ axis, coord, side, cfg) >= min_weight:
-                continue  # the room's bound hides nothing; the nearer candidates would hide even more
             # normal towards the cameras: for the + side (beyond the cameras along +axis) it is -axis
             n = -axis * side
             out.append((n, float(-(n @ (axis * coord)))))

@@ -127,9 +127,6 @@ class PlanarFillConfig:
     layout_floor_margin_m: float = 0.3
     #: a bounding plane needs filled pixels of at least this fraction of one image, over the fragment
     layout_min_weight_fraction: float = 0.015
-    #: ... and hides fewer stereo points than that weight lying beyond it by more than this, metres
-    #: (seen from the cameras, all on its near side: a furniture front the fills took for the far wall)
-    layout_hidden_margin_m: float = 0.3
     #: a hole takes a bounding plane only with this many depths on its rim lying on the plane
     layout_min_rim_support_px: int = 8
     #: a floor or ceiling hole takes its bounding plane only when, along its rim on that plane, its colour
