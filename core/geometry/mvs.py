@@ -738,8 +738,6 @@ def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConf
 
 def _sweep(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
            previous: list[StereoView], steps: _Steps) -> SweptFragment:
-    """Neighbours, then the fronto-parallel sweep, the room's wall direction, the family sweeps and the
-    optional refinement on finer images, per reference keyframe."""
     t_start = time.perf_counter()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
@@ -875,15 +873,12 @@ def _sweep(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig
 
         best = _map_refs(refined, refs, workers, steps, "sweep_fine")
     timings["sweep_fine"] = time.perf_counter() - t0
-    return SweptFragment(None, cfg=cfg, steps=steps, n=n, lent=lent, colors=colors, poses_in=poses_in, Ks_w=Ks_w,
-                         neighbours=neighbours, refs=refs, size_hw=(h, w), output_hw=(Ho, Wo),
-                         depth_range_m=(min_d, max_d), device=device, std=std, Kt=Kt, Tt=Tt, rays=rays, best=best,
-                         yaw_deg=yaw_deg, yaw_trusted=yaw_from_lines or cfg.wall_yaw_deg is not None,
-                         yaw_estimated=yaw_estimated, timings=timings, t_start=t_start)
+    return SweptFragment(None, cfg, steps, n, lent, colors, poses_in, Ks_w, neighbours, refs, (h, w), (Ho, Wo),
+                         (min_d, max_d), device, std, Kt, Tt, rays, best, yaw_deg,
+                         yaw_from_lines or cfg.wall_yaw_deg is not None, yaw_estimated, timings, t_start)
 
 
 def _finish(swept: SweptFragment, room_planes: tuple | None = None) -> MvsResult:
-    """Photometric and multi-view filtering of the swept depth, then the planar fill of the holes."""
     if swept.result is not None:
         return swept.result
     cfg, steps, n, refs, neighbours = swept.cfg, swept.steps, swept.n, swept.refs, swept.neighbours
