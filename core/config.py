@@ -320,10 +320,6 @@ class ReconConfig:
     #: mvs: CPU threads its plane sweeps run in, one reference keyframe each (the depth maps are the same
     #: for any number); None = one per core, at most 4
     sweep_threads: int | None = None
-    #: mvs on a video: the next fragment's plane sweeps run in a background thread while a fragment is
-    #: filled, fused, detected and tracked (the same planes; False = one fragment at a time). Its
-    #: 'geometry' time then counts the wait for those sweeps, not the part that ran beside other stages
-    stereo_ahead: bool = True
     #: neural: full | no_plane_branch | no_voting_branch (the paper's clustering ablations, core/neural/backend.py)
     neural_variant: str = "full"
     detect: DetectConfig = field(default_factory=DetectConfig)

@@ -184,99 +184,6 @@ def _mvs_config(room_wall_yaw_deg: float | None, room_planes: tuple, sweep_threa
                      sweep_workers=max(0, int(sweep_threads or 0)))
 
 
-@dataclass
-class _AheadFragment:
-    """A fragment whose plane sweeps were started ahead (``_StereoAhead``)."""
-
-    frames: list[Frame]
-    frame_indices: list[int]
-    load_ms: float
-    future: Any
-    #: the fragment's last keyframes lent to the next fragment's stereo; their depth is set when this
-    #: fragment is finished (the next fragment's sweeps only need their images and poses)
-    lend: list = field(default_factory=list)
-    swept: Any = None
-    wait_ms: float = 0.0
-
-
-class _StereoAhead:
-    """mvs on a video, one fragment ahead: while a fragment is filtered, filled, fused, detected and
-    tracked on the calling thread (mostly Python), the next fragment's plane sweeps (torch and OpenCV
-    kernels that release the GIL) run in a background thread, so that both cores stay busy. The depth
-    maps are those of one fragment at a time: the sweeps need only the images and poses (of the previous
-    fragment's last keyframes too, whose depth the filtering reads later), and the room's planes from
-    the map are read when the fragment is finished. Torch's thread count is set once for the run."""
-
-    def __init__(self, device: str, max_depth_m: float, room_wall_yaw_deg: float | None,
-                 sweep_threads: int | None):
-        import threading
-        from concurrent.futures import ThreadPoolExecutor
-
-        import torch
-
-        self.config = _mvs_config(room_wall_yaw_deg, (), sweep_threads)
-        self.device, self.max_depth_m = device, max_depth_m
-        self.queued: _AheadFragment | None = None
-        self._stop = threading.Event()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planarrecon-ahead")
-        self._threads_before = torch.get_num_threads()
-        if self.config.torch_threads is not None and str(device).startswith("cpu"):
-            torch.set_num_threads(max(1, int(self.config.torch_threads)))
-
-    def start(self, frames: list[Frame], frame_indices: list[int], load_ms: float) -> None:
-        """Start the sweeps of the next fragment; the queued one (if any) must have been taken."""
-        from .geometry.mvs import StereoView, sweep_fragment
-
-        previous = self.queued_lend
-        future = self._pool.submit(sweep_fragment, [f.color for f in frames], [f.K_color for f in frames],
-                                   [f.pose for f in frames], device=self.device, max_depth_m=self.max_depth_m,
-                                   config=self.config, previous=previous, cancel=self._stop.is_set)
-        keep = max(0, int(self.config.previous_keyframes))
-        lend = [StereoView(f.color, np.asarray(f.K_color, np.float64), np.asarray(f.pose, np.float64), None)
-                for f in frames[len(frames) - keep:]] if keep else []
-        self.queued = _AheadFragment(list(frames), list(frame_indices), load_ms, future, lend)
-
-    @property
-    def queued_lend(self) -> list:
-        return self.queued.lend if self.queued is not None else []
-
-    def take(self) -> _AheadFragment | None:
-        """The queued fragment, its sweeps waited for (the wait in ``wait_ms``), or None; the next
-        fragment's sweeps lend its last keyframes (``start`` reads them from the queue first)."""
-        ahead = self.queued
-        if ahead is None:
-            return None
-        t0 = time.perf_counter()
-        ahead.swept = ahead.future.result()
-        ahead.wait_ms = 1000.0 * (time.perf_counter() - t0)
-        return ahead
-
-    def finish(self, ahead: _AheadFragment, room_planes: tuple) -> list[DepthView]:
-        """The fragment's depth views (filtering and planar fill on this thread); sets the depth of the
-        keyframes it lends to the next fragment."""
-        from .geometry.mvs import finish_fragment
-
-        depths = finish_fragment(ahead.swept, room_planes)
-        views = [_depth_view(d, f.color.shape, f.K_color, f.pose) for d, f in zip(depths, ahead.frames)]
-        for lent, view in zip(ahead.lend, views[len(views) - len(ahead.lend):]):
-            lent.depth_m = view.depth_m
-        return views
-
-    def close(self) -> None:
-        """Stop a background sweep (it ends at its next keyframe) and wait for it; restore torch's threads."""
-        import torch
-
-        self._stop.set()
-        if self.queued is not None:
-            try:
-                self.queued.future.result()
-            except Exception:  # noqa: BLE001 - cancelled, or failed after the run already stopped
-                pass
-        self._pool.shutdown(wait=True)
-        if torch.get_num_threads() != self._threads_before:
-            torch.set_num_threads(self._threads_before)
-
-
 def _depth_view(depth_m: np.ndarray, color_shape: tuple, K_color: np.ndarray, pose: np.ndarray) -> DepthView:
     """A stereo depth map as a DepthView: the colour's intrinsics scaled to the depth map's size."""
     from .io.scannet import scale_intrinsics
@@ -423,8 +330,6 @@ class Reconstructor:
 
     def _reset(self, sequence: FrameSequence | None) -> None:
         self.keyframe_indices: list[int] = []
-        #: how many of keyframe_indices belong to fragments already in the map
-        self._fused_keyframes = 0
         #: the keyframe rule of the run, in words ("every photo", "moved 0.1 m or turned 15 deg")
         self.keyframe_rule = ""
         #: mvs: the previous fragment's last keyframes with their depth, stereo neighbours of the next fragment
@@ -556,18 +461,10 @@ class Reconstructor:
         pending: list[Frame] = []
         pending_idx: list[int] = []
         load_ms = 0.0
-        ahead = _StereoAhead(self.device, cfg.resolved_max_depth_m("mvs"), self.room_wall_yaw_deg, cfg.sweep_threads) \
-            if self.backend == "mvs" and self._photo_views is None and cfg.stereo_ahead else None
-
-        def fragment(frames: list[Frame], frame_indices: list[int], ms: float) -> FragmentUpdate | None:
-            if ahead is None:
-                return self._process_fragment(frames, frame_indices, ms, detector)
-            return self._process_ahead(ahead, frames, frame_indices, ms, detector)
-
         try:
             for i in range(n):
                 if cancel is not None and cancel():
-                    self._cancel(len(self.keyframe_indices) - self._fused_keyframes)
+                    self._cancel(len(pending))
                     return
                 self.frames_done = i + 1
                 if not selector.feed(i, poses[i]):
@@ -578,35 +475,28 @@ class Reconstructor:
                 self.keyframe_indices.append(i)
                 load_ms += 1000.0 * (time.perf_counter() - t0)
                 if len(pending) == cfg.fragment_keyframes:
-                    update = fragment(pending, pending_idx, load_ms)
+                    update = self._process_fragment(pending, pending_idx, load_ms, detector)
                     pending, pending_idx, load_ms = [], [], 0.0
-                    if update is None:
-                        continue  # the first fragment's sweeps run ahead; it is finished with the next
                     yield update
                     if cancel is not None and cancel():
-                        self._cancel(len(self.keyframe_indices) - self._fused_keyframes)
+                        self._cancel(0)
                         return
             if pending:
-                if self.n_fragments == 0 and (ahead is None or ahead.queued is None):
+                if self.n_fragments == 0:
                     self._warn(f"only {len(pending)} keyframe(s) in the whole sequence (fewer than one fragment of "
                                f"{cfg.fragment_keyframes}); processing them as one fragment")
-                update = fragment(pending, pending_idx, load_ms)
+                update = self._process_fragment(pending, pending_idx, load_ms, detector)
                 pending, pending_idx = [], []
-                if update is not None:
-                    yield update
-            if ahead is not None and ahead.queued is not None:
-                yield self._process_ahead(ahead, [], [], 0.0, detector)  # the last fragment
+                yield update
             if len(self.keyframe_indices) == 1:
                 self._warn("the camera never moved more than "
                            f"{translation_m:g} m or turned more than {rotation_deg:g} deg: "
                            "a single keyframe was used")
             self.complete = True
         finally:
-            if ahead is not None:
-                ahead.close()
-            # stopped early (cancel, Ctrl-C, an error): the unfinished fragments' keyframes were never fused
-            if not self.complete:
-                del self.keyframe_indices[self._fused_keyframes:]
+            # stopped early (cancel, Ctrl-C, an error): the unfinished fragment's keyframes were never fused
+            if pending_idx and not self.complete:
+                del self.keyframe_indices[-len(pending_idx):]
             self._photo_views = None  # the photo set's depth maps (up to 200 at 640 px) are fused by now
             self._t_end = time.perf_counter()
 
@@ -632,24 +522,8 @@ class Reconstructor:
             msg += f"; the unfinished fragment ({dropped_keyframes} keyframe(s)) was dropped"
         logger.info(msg)
 
-    def _process_ahead(self, ahead: _StereoAhead, frames: list[Frame], frame_indices: list[int], load_ms: float,
-                       detector: Callable) -> FragmentUpdate | None:
-        """With the sweeps one fragment ahead: wait for the queued fragment's sweeps, start those of
-        ``frames`` (none: the sequence ended), then finish the queued fragment (None when there was none)."""
-        queued = ahead.take()
-        if frames:
-            ahead.start(frames, frame_indices, load_ms)
-        else:
-            ahead.queued = None
-        if queued is None:
-            return None
-        return self._process_fragment(queued.frames, queued.frame_indices, queued.load_ms, detector,
-                                      ahead=(ahead, queued))
-
     def _process_fragment(self, frames: list[Frame], frame_indices: list[int], load_ms: float,
-                          detector: Callable, ahead: tuple | None = None) -> FragmentUpdate:
-        """One fragment: geometry, detection, tracking into the map. ``ahead``: (_StereoAhead, its
-        _AheadFragment) when the fragment's sweeps ran ahead (the wait for them counts as geometry)."""
+                          detector: Callable) -> FragmentUpdate:
         cfg = self.config
         index = self.n_fragments
         messages: list[str] = []
@@ -668,9 +542,6 @@ class Reconstructor:
             views = _depth_views(frames)
         elif self._photo_views is not None:
             views = [self._photo_views[i] for i in frame_indices if i in self._photo_views]
-        elif ahead is not None:
-            t0 -= ahead[1].wait_ms / 1000.0
-            views = ahead[0].finish(ahead[1], self._room_planes())
         else:
             views, self._lent_views = _mvs_views(frames, self.device, max_depth, self.room_wall_yaw_deg,
                                                  self._room_planes(), self._lent_views,
@@ -724,7 +595,6 @@ class Reconstructor:
         self.fragment_timings.append({"keyframes": len(frame_indices), **{f"{k}_ms": round(v, 2) for k, v in timings.items()},
                                       "map_planes": len(snapshot)})
         self.n_fragments += 1
-        self._fused_keyframes += len(frame_indices)
         return FragmentUpdate(fragment_index=index, keyframe_indices=list(frame_indices),
                               frames_done=self.frames_done, frames_total=self.frames_total,
                               planes=snapshot, added=added, updated=updated, removed=removed,

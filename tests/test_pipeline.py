@@ -202,7 +202,7 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
                         real(frames, dev, depth, yaw, room, previous, **kw))
     poses = orbit_poses(60, radius=0.3)[:6]
     seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
-    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all", stereo_ahead=False))
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all"))
     list(rec.run(seq))
     assert calls == [(6, 48)] and rec.room_wall_yaw_deg == 12.5 and set(seen) == {12.5}
     assert rooms[0] == ()       # the map's walls, floors and ceilings so far: none before the first fragment
@@ -210,68 +210,9 @@ def test_mvs_fragments_get_the_room_wall_direction(monkeypatch):
     assert lent[0] == [] and [v.pose_c2w.tolist() for v in lent[1]] == [p.tolist() for p in poses[:3]]
     assert all(v.depth_m.shape == (120, 160) and v.color.shape == (120, 160, 3) for v in lent[1])
     calls.clear(), seen.clear()
-    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, room_wall_direction=False, stereo_ahead=False))
+    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, room_wall_direction=False))
     list(rec.run(seq))
     assert calls == [] and rec.room_wall_yaw_deg is None and set(seen) == {None}
-
-
-def test_mvs_sweeps_one_fragment_ahead_give_the_same_planes(monkeypatch):
-    """With the next fragment's sweeps in a background thread (the default for a video), the stereo gets
-    what it gets one fragment at a time: the room's direction, the previous fragment's last keyframes
-    (their depth set by the time the fragment is finished) and the map's room planes after the previous
-    fragment; the planes and updates are the same, and torch's thread count is restored."""
-    import torch
-
-    from planarrecon_blender.core import pipeline
-    from planarrecon_blender.core.geometry import mvs
-
-    monkeypatch.setattr(pipeline, "room_wall_yaw_deg", lambda seq, n, k: 12.5)
-    swept_with, finished_with = [], []
-    real_sweep, real_finish = mvs.sweep_fragment, mvs.finish_fragment
-
-    def sweep(colors, Ks, poses, **kw):
-        swept_with.append((kw["config"].room_wall_yaw_deg, list(kw["previous"])))
-        return real_sweep(colors, Ks, poses, **kw)
-
-    def finish(swept, room_planes=None):
-        finished_with.append((room_planes, [v.depth_m.shape for v in swept.lent]))
-        return real_finish(swept, room_planes)
-
-    monkeypatch.setattr(mvs, "sweep_fragment", sweep)
-    monkeypatch.setattr(mvs, "finish_fragment", finish)
-    poses = orbit_poses(60, radius=0.3)[:8]
-    seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
-    threads = torch.get_num_threads()
-    runs = {}
-    for ahead in (False, True):
-        rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all", stereo_ahead=ahead))
-        ups = list(rec.run(seq))
-        runs[ahead] = ([(u.fragment_index, u.keyframe_indices, u.added, u.updated) for u in ups],
-                       [(p.id, p.normal.tolist(), p.offset, len(p.points)) for p in rec.result.planes],
-                       rec.result.keyframe_indices)
-        assert torch.get_num_threads() == threads
-    assert runs[True] == runs[False] and len(runs[True][0]) == 3   # fragments of 3, 3 and the tail's 2
-    assert [yaw for yaw, _ in swept_with] == [12.5] * 3
-    assert [[v.pose_c2w.tolist() for v in prev] for _, prev in swept_with] == \
-        [[], [p.tolist() for p in poses[:3]], [p.tolist() for p in poses[3:6]]]
-    assert [shapes for _, shapes in finished_with] == [[], [(120, 160)] * 3, [(120, 160)] * 3]
-    assert finished_with[0][0] == () and len(finished_with[2][0]) >= len(finished_with[1][0])
-
-
-def test_mvs_sweeps_ahead_stop_with_a_cancel_and_keep_the_fused_fragments():
-    """A cancel while the next fragment's sweeps run ahead: the run stops, the background thread is
-    gone, and only the keyframes of the fragments in the map stay in the result."""
-    import threading
-
-    poses = orbit_poses(60, radius=0.3)[:9]
-    seq = MemorySequence(room_scene(seed=0, size=ROOM), poses, 160, 120, with_depth=False)
-    rec = stand_in(ReconConfig(geometry="mvs", fragment_keyframes=3, keyframe_mode="all"))
-    ups = []
-    for u in rec.run(seq, cancel=lambda: len(ups) >= 1):
-        ups.append(u)
-    assert len(ups) == 1 and rec.result.cancelled
-    assert rec.result.keyframe_indices == ups[0].keyframe_indices == [0, 1, 2]
-    assert not [t for t in threading.enumerate() if t.name.startswith("planarrecon-ahead")]
 
 
 def test_mvs_depth_of_wide_photos_is_fused_at_640_px():

@@ -680,76 +680,21 @@ def _map_refs(fn, refs: list[int], workers: int, steps: _Steps, stage: str) -> d
         return dict(zip(refs, pool.map(checked, refs)))
 
 
-@dataclass
-class SweptFragment:
-    """What a fragment's plane sweeps leave for its filtering and planar fill (``sweep_fragment``, then
-    ``finish_fragment``): the sweeps' best planes per reference keyframe and what they were computed
-    with. ``result`` is set instead when there is nothing to sweep (no keyframe, no neighbours)."""
-
-    result: MvsResult | None
-    cfg: MvsConfig | None = None
-    steps: _Steps | None = None
-    #: the fragment's keyframes (n), then the lent ones: their StereoViews (depth read when finishing)
-    n: int = 0
-    lent: list = field(default_factory=list)
-    colors: list = field(default_factory=list)
-    poses_in: list = field(default_factory=list)
-    Ks_w: list = field(default_factory=list)
-    neighbours: list = field(default_factory=list)
-    refs: list = field(default_factory=list)
-    size_hw: tuple = (0, 0)
-    output_hw: tuple = (0, 0)
-    depth_range_m: tuple = (0.0, 0.0)
-    device: str = "cpu"
-    std: dict = field(default_factory=dict)
-    Kt: list = field(default_factory=list)
-    Tt: list = field(default_factory=list)
-    rays: list = field(default_factory=list)
-    best: dict = field(default_factory=dict)
-    yaw_deg: float | None = None
-    yaw_trusted: bool = False
-    yaw_estimated: bool = False
-    timings: dict = field(default_factory=dict)
-    t_start: float = 0.0
-
-
-def sweep_fragment(colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], *, device: str = "cpu",
-                   max_depth_m: float = 3.0, config: MvsConfig | None = None, previous: list[StereoView] = (),
-                   cancel: Callable[[], bool] | None = None) -> SweptFragment:
-    """The first half of ``estimate_depth_maps``: the plane sweeps of the fragment's keyframes (torch and
-    OpenCV kernels, mostly outside the GIL, so a caller may run them in a thread beside other work).
-    ``previous``: as for estimate_depth_maps, except that their ``depth_m`` may still be None here (it is
-    read by ``finish_fragment``). Leaves torch's thread count as it is (the caller sets it)."""
-    return _sweep(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=config or MvsConfig(),
-                  previous=previous, steps=_Steps(cancel))
-
-
-def finish_fragment(swept: SweptFragment, room_planes: tuple | None = None) -> list[np.ndarray]:
-    """The second half of ``estimate_depth_maps``: the filtering and planar fill of a swept fragment, with
-    the room's planes known by now (None: those of the fragment's config); the depth maps."""
-    return _finish(swept, room_planes).depth_maps
-
-
 def _run_mvs(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
              previous: list[StereoView] = (), steps: _Steps | None = None) -> MvsResult:
-    return _finish(_sweep(colors, Ks, poses, device=device, max_depth_m=max_depth_m, cfg=cfg, previous=previous,
-                          steps=steps or _Steps()))
-
-
-def _sweep(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig,
-           previous: list[StereoView], steps: _Steps) -> SweptFragment:
     t_start = time.perf_counter()
+    steps = steps or _Steps()
     H0, W0 = _validate(colors, Ks, poses)
     n = len(colors)
     Ho, Wo = _working_size(H0, W0, cfg.output_width_px)
     zeros = [np.zeros((Ho, Wo), np.float32) for _ in range(n)]
     if n == 0:
-        return SweptFragment(MvsResult([], [], None, False, {}))
+        return MvsResult([], [], None, False, {})
     if not (max_depth_m > cfg.min_depth_m):
         raise InputError(f"mvs: max_depth_m ({max_depth_m}) must exceed min_depth_m ({cfg.min_depth_m})")
     # lent keyframes of the previous fragment follow the fragment's own (indices n, n + 1, ...): neighbours only
     lent = [v for v in list(previous)[-cfg.previous_keyframes:] if cfg.previous_keyframes > 0
-            and np.asarray(v.color).shape[:2] == (H0, W0) and (v.depth_m is None or np.asarray(v.depth_m).ndim == 2)]
+            and np.asarray(v.color).shape[:2] == (H0, W0) and np.asarray(v.depth_m).ndim == 2]
     colors = list(colors) + [v.color for v in lent]
     Ks_in = [np.asarray(K, np.float64) for K in Ks] + [np.asarray(v.K, np.float64) for v in lent]
     poses_in = [np.asarray(T, np.float64) for T in poses] + [np.asarray(v.pose_c2w, np.float64) for v in lent]
@@ -763,8 +708,10 @@ def _sweep(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig
         with_lent = select_neighbours(Ks_w, poses_in, (h, w), max_depth_m, cfg)
         neighbours = [nb if nb else with_lent[r] for r, nb in enumerate(neighbours)]
     neighbours += [[] for _ in lent]
+    lent_depth = {n + j: cv2.resize(np.asarray(v.depth_m, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+                  for j, v in enumerate(lent)}
     if not any(neighbours):
-        return SweptFragment(MvsResult(zeros, neighbours[:n], None, False, {"total": time.perf_counter() - t_start}))
+        return MvsResult(zeros, neighbours[:n], None, False, {"total": time.perf_counter() - t_start})
 
     dev = torch.device(device)
     dt = torch.float32
@@ -873,20 +820,6 @@ def _sweep(colors, Ks, poses, *, device: str, max_depth_m: float, cfg: MvsConfig
 
         best = _map_refs(refined, refs, workers, steps, "sweep_fine")
     timings["sweep_fine"] = time.perf_counter() - t0
-    return SweptFragment(None, cfg, steps, n, lent, colors, poses_in, Ks_w, neighbours, refs, (h, w), (Ho, Wo),
-                         (min_d, max_d), device, std, Kt, Tt, rays, best, yaw_deg,
-                         yaw_from_lines or cfg.wall_yaw_deg is not None, yaw_estimated, timings, t_start)
-
-
-def _finish(swept: SweptFragment, room_planes: tuple | None = None) -> MvsResult:
-    if swept.result is not None:
-        return swept.result
-    cfg, steps, n, refs, neighbours = swept.cfg, swept.steps, swept.n, swept.refs, swept.neighbours
-    (h, w), (Ho, Wo), (min_d, max_d) = swept.size_hw, swept.output_hw, swept.depth_range_m
-    dev, dt = torch.device(swept.device), torch.float32
-    n_all, best, std, timings = len(swept.colors), swept.best, swept.std, swept.timings
-    lent_depth = {n + j: cv2.resize(np.asarray(v.depth_m, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-                  for j, v in enumerate(swept.lent)}
 
     # filtering
     t0 = time.perf_counter()
@@ -895,7 +828,7 @@ def _finish(swept: SweptFragment, room_planes: tuple | None = None) -> MvsResult
         raw[r] = _photometric_filter(best[r], std[r], cfg, min_d, max_d)
     for i, d in lent_depth.items():
         raw[i] = torch.from_numpy(d.reshape(-1)).to(device=dev, dtype=dt)
-    consistent = geometric_consistency(raw, swept.Kt, swept.Tt, swept.rays, neighbours, h, w, cfg.consistency_rel_tol,
+    consistent = geometric_consistency(raw, Kt, Tt, rays, neighbours, h, w, cfg.consistency_rel_tol,
                                        cfg.min_consistent_views)
     sparse = {r: _remove_small_regions(consistent[r].reshape(h, w).cpu().numpy(), cfg.min_region_px)
               for r in refs}
@@ -906,20 +839,19 @@ def _finish(swept: SweptFragment, room_planes: tuple | None = None) -> MvsResult
     dense = dict(sparse)
     fill_stats = {}
     if cfg.planar_fill.enabled:
-        dense, fill_stats = _planar_fill(swept.colors, sparse, neighbours, refs, swept.Ks_w, swept.poses_in,
-                                         swept.rays, swept.yaw_deg, swept.yaw_trusted, h, w, min_d, max_d,
-                                         cfg.planar_fill, cfg.room_planes if room_planes is None else room_planes,
-                                         lent_depth, cfg.ceiling_edges, steps)
+        dense, fill_stats = _planar_fill(colors, sparse, neighbours, refs, Ks_w, poses_in, rays, yaw_deg,
+                                         yaw_from_lines or cfg.wall_yaw_deg is not None, h, w, min_d, max_d,
+                                         cfg.planar_fill, cfg.room_planes, lent_depth, cfg.ceiling_edges, steps)
     timings["planar_fill"] = time.perf_counter() - t0
     out = []
     for r in range(n):
         if not neighbours[r]:
-            out.append(np.zeros((Ho, Wo), np.float32))
+            out.append(zeros[r])
             continue
         d = torch.from_numpy(dense[r]).to(dev)
         out.append(upsample_depth(d, Ho, Wo).cpu().numpy().astype(np.float32))
-    timings["total"] = time.perf_counter() - swept.t_start
-    return MvsResult(out, neighbours[:n], swept.yaw_deg, swept.yaw_estimated, timings, fill_stats)
+    timings["total"] = time.perf_counter() - t_start
+    return MvsResult(out, neighbours[:n], yaw_deg, yaw_estimated, timings, fill_stats)
 
 
 def _dominant_axes_world(yaw_deg: float | None) -> np.ndarray:
