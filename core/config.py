@@ -247,7 +247,8 @@ class MeshConfig:
     #: a wardrobe): within the support's convex hull, where another plane lies up to this far in
     #: front of it and none behind it (an opening the cameras saw through), or where furniture up to
     #: this far in front shadows it from most keyframe cameras (the wall under a desk; a wall is then
-    #: also closed down to the floor and up to the ceiling), metres; 0 = off
+    #: also closed down to the floor and up to the ceiling), metres; 0 = off. A ceiling is also
+    #: filled over the floor's outline where that joins its support and nothing was seen above it
     fill_hidden_m: float = 1.5
     #: gaps up to about this wide between parts of a floor's, a ceiling's or a wall's support are closed
     #: where the cameras saw nothing behind them (a strip beside a door that no camera saw: the tracking

@@ -484,6 +484,36 @@ def test_openings_and_the_room_outside_its_walls_are_not_filled():
     assert _mesh_of([l_floor] + cabinet, 1, cameras).area > 12.0 - 1.5 * 1.5 + 1.0
 
 
+def test_a_ceiling_spans_the_floors_footprint_but_not_where_something_was_seen_above_it():
+    """A uniform ceiling (4 x 3 m room, 2.5 m high) whose support is a strip along one wall (what a
+    camera at eye height sees of it): it is filled over the floor's footprint, beyond its own support's
+    hull. With points seen above the ceiling (an opening to a loft) that part stays open; a plane that
+    is no ceiling, or a floor that is missing, changes nothing; nor does a floor's outline beyond a
+    wall."""
+    floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.0, 3.0), "floor")
+    ceiling_q = _quad(2, [0, 3.0, 2.5], [1, 0, 0], [0, -1, 0], 4.0, 3.0)          # facing down
+    strip = quad_points(ceiling_q, trim=(0, 0, 0, 2.2))                             # 0.8 m along y = 3
+
+    def ceiling_mesh(label: str, *others: Plane):
+        ceiling = Plane(2, np.array([0, 0, -1.0]), 2.5, strip, float(len(strip)), label=label)
+        return _mesh_of([ceiling, *others], 2, _DESK_CAMERAS)
+
+    assert ceiling_mesh("ceiling").area == pytest.approx(4.0 * 0.8, rel=0.05)      # no floor: the strip
+    full = ceiling_mesh("ceiling", floor)
+    assert full.area == pytest.approx(4.0 * 3.0, rel=0.03) and not full.more_outlines
+    assert ceiling_mesh("horizontal", floor).area == pytest.approx(4.0 * 0.8, rel=0.05)
+    loft = _plane(_quad(3, [0, 0, 3.2], [1, 0, 0], [0, 1, 0], 1.5, 1.0), "other")  # seen 0.7 m above
+    open_part = ceiling_mesh("ceiling", floor, loft)
+    assert 4.0 * 3.0 - 1.5 * 1.0 - 0.8 < open_part.area < 4.0 * 3.0 - 1.0, open_part.area
+    # a floor whose outline runs 0.5 m past the wall at x = 4 (stereo beyond it): the ceiling stops at
+    # the wall; past the end of a shorter wall (y 0-2, an L-shaped room's inner wall) it goes on
+    wide_floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.5, 3.0), "floor")
+    wall = _plane(_quad(4, [4.0, 3.0, 0.0], [0, -1, 0], [0, 0, 1], 3.0, 2.5), "wall")   # x = 4, facing -x
+    assert ceiling_mesh("ceiling", wide_floor, wall).area == pytest.approx(4.0 * 3.0, rel=0.03)
+    short = _plane(_quad(4, [4.0, 2.0, 0.0], [0, -1, 0], [0, 0, 1], 2.0, 2.5), "wall")   # y 0-2 only
+    assert ceiling_mesh("ceiling", wide_floor, short).area == pytest.approx(4.0 * 3.0 + 0.5 * 1.0, rel=0.04)
+
+
 def test_snapping_clips_beyond_the_line_within_the_vertex_cap():
     """A floor outline along a wall (x = 4) with a spike 5 cm through it: snapping moves the edges
     along the wall onto the wall line and clips the spike, which adds a vertex; it does so only

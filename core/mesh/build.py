@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -39,6 +39,9 @@ _FILL_MIN_GAP_M = 0.08
 #: a room wall in front of a wall-labelled plane within this angle of parallel to it stops that
 #: plane's filling down to the floor (the plane is recessed behind it: a window's back), degrees
 _RECESS_MAX_ANGLE_DEG = 30.0
+#: a ceiling takes the floor's footprint (HiddenCues.footprint) when |normal_z| is at least this
+#: (nearly horizontal: the floor's support then projects straight up onto it)
+_VERTICAL_FOOTPRINT_NZ = 0.98
 #: at most this many keyframe cameras cast shadows onto a plane (spread evenly over the keyframes)
 _MAX_SHADOW_CAMERAS = 24
 #: an occluder point's shadow is used when it is at most this much larger than the point (points
@@ -195,6 +198,11 @@ def _hidden_cues(plane: Plane, basis, support_2d: np.ndarray, points: np.ndarray
     behind = other & (signed < -_FILL_MIN_GAP_M) & (signed >= -reach_m)
     cues = HiddenCues(in_front=basis.to_2d(points[front]), behind=basis.to_2d(points[behind]),
                       bridge_m=bridge_m if plane.label in ROOM_SURFACE_LABELS else 0.0)
+    if int(plane.id) == room.main_ceiling_id and len(room.floor_cells_m) and abs(n[2]) >= _VERTICAL_FOOTPRINT_NZ:
+        below = room.floor_cells_m[room.floor_cells_m @ n + d > 0]
+        below = below[~_beyond_walls(below, points, owner, room.walls)]
+        if len(below):
+            cues.footprint = basis.to_2d(below)
     furniture = front & ~np.isin(owner, list(room.boundary_normals))
     if camera_centres_m is not None and len(camera_centres_m) and furniture.any():
         cues.shadows = _camera_shadows(n, d, basis, points[furniture], camera_centres_m)
@@ -216,6 +224,14 @@ class _RoomFacts:
     boundary_normals: dict[int, np.ndarray]
     floor_z: float | None
     ceiling_z: float | None
+    #: the ceiling with the most support, the one that spans the floors' outline (None: no ceiling;
+    #: a small second ceiling is often a wrong one, and a higher one would be hidden by the first)
+    main_ceiling_id: int | None = None
+    #: the planes labelled wall: (id, unit normal towards the cameras, offset)
+    walls: list[tuple[int, np.ndarray, float]] = field(default_factory=list)
+    #: (F, 3) world metres: the cell centres of the floors' outlines (their kept parts, with what was
+    #: filled as hidden), the room's footprint for the ceilings; set once the floors are outlined
+    floor_cells_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @classmethod
     def of(cls, planes: list[Plane]) -> "_RoomFacts":
@@ -224,7 +240,9 @@ class _RoomFacts:
         bounding = [p for p in planes if p.label in ROOM_SURFACE_LABELS]
         normals = {int(p.id): np.asarray(p.normal, float) / np.linalg.norm(p.normal) for p in bounding}
         floor_z, ceiling_z = _room_heights(planes)
-        return cls(normals, floor_z, ceiling_z)
+        ceilings = [p for p in planes if p.label == "ceiling"]
+        main = max(ceilings, key=lambda p: len(p.points)).id if ceilings else None
+        return cls(normals, floor_z, ceiling_z, None if main is None else int(main))
 
 
 def _room_heights(planes: list[Plane]) -> tuple[float | None, float | None]:
@@ -254,6 +272,38 @@ def _wall_fill_range(basis, points_2d: np.ndarray, floor_z: float | None,
     return low, high
 
 
+def _beyond_walls(cells_m: np.ndarray, points: np.ndarray, owner: np.ndarray,
+                  walls: list[tuple[int, np.ndarray, float]]) -> np.ndarray:
+    """(F,) bool: the cells (F, 3) world metres that lie behind a wall ((id, unit normal towards the
+    cameras, offset)), more than _FILL_MIN_GAP_M on its far side, within its extent along itself (its
+    support's ``points``, plus that gap): outside the room, where a floor's outline ran past the wall.
+    A wall's plane bounds nothing beyond its ends (an L-shaped room's other arm lies behind an inner
+    wall's plane, past its end)."""
+    out = np.zeros(len(cells_m), bool)
+    for wall_id, n, d in walls:
+        pts = points[owner == wall_id]
+        if len(pts) < 3:
+            continue
+        along = np.array([-n[1], n[0], 0.0])
+        along /= max(float(np.linalg.norm(along)), 1e-9)
+        u_wall, u_cells = pts @ along, cells_m @ along
+        within = (u_cells >= u_wall.min() - _FILL_MIN_GAP_M) & (u_cells <= u_wall.max() + _FILL_MIN_GAP_M)
+        out |= within & (cells_m @ n + d < -_FILL_MIN_GAP_M)
+    return out
+
+
+def _outline_cells_m(outlines: list[tuple]) -> np.ndarray:
+    """(F, 3) world metres: the centres of every other cell (in both directions) of the rasters of
+    ``outlines`` ((PlaneBasis, RasterOutline) pairs: the main part and the kept parts)."""
+    chunks = []
+    for basis, outline in outlines:
+        for part in [outline] + outline.parts:
+            rows, cols = np.nonzero(part.mask[::2, ::2])
+            uv = part.origin_m + (np.stack([cols, rows], 1) * 2 + 0.5) * part.cell_m
+            chunks.append(basis.to_3d(uv))
+    return np.concatenate(chunks) if chunks else np.zeros((0, 3))
+
+
 def build_plane_meshes(planes: list[Plane], config: MeshConfig,
                        camera_centres_m: np.ndarray | None = None,
                        context: list[Plane] | None = None) -> list[PlaneMesh]:
@@ -268,10 +318,12 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
     others = [p for p in (context or []) if int(p.id) not in meshed_ids]
     all_points, owner = _all_support_points(list(planes) + others)
     room = _RoomFacts.of(list(planes) + others)
-    for plane in planes:
+    room.walls = [(int(p.id), *_front_side(p, camera_centres_m)) for p in list(planes) + others if p.label == "wall"]
+
+    def outline_of(plane: Plane):
         pts = np.asarray(plane.points, float).reshape(-1, 3)
         if len(pts) < 3 or not np.isfinite(plane.normal).all() or not np.linalg.norm(plane.normal) > 0:
-            continue
+            return None
         basis = plane_basis(plane.normal, plane.offset)
         pts_2d = basis.to_2d(pts)
         hidden = _hidden_cues(plane, basis, pts_2d, all_points, owner, room, config.fill_hidden_m, camera_centres_m,
@@ -280,7 +332,17 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
                                   config.min_hole_area_m2, config.min_part_area_m2, hidden)
         if outline is None:
             log.debug("plane %d: too few support points for an outline", plane.id)
+            return None
+        return basis, outline
+
+    # the floors first (also those only in the context): their outlines are the ceilings' footprint
+    outlines = {int(p.id): outline_of(p) for p in list(planes) + others if p.label == "floor"}
+    room.floor_cells_m = _outline_cells_m([o for o in outlines.values() if o is not None])
+    outlines.update({int(p.id): outline_of(p) for p in planes if p.label != "floor"})
+    for plane in planes:
+        if outlines.get(int(plane.id)) is None:
             continue
+        basis, outline = outlines[int(plane.id)]
         prior = _WALL_AXIS_PRIOR_DEG if abs(basis.normal[2]) < _VERTICAL_NZ else 0.0
         for part in [outline] + outline.parts:  # the main part first
             outer, holes = lowpoly_polygon(part, config, prior)

@@ -91,6 +91,10 @@ class HiddenCues:
     bridge_m: for a floor, a ceiling or a wall: gaps up to about this wide between parts of the support
         (a morphological close) are filled too, where nothing was seen behind them: one surface of the
         room, with a strip that no camera saw.
+    footprint: (F, 2), for the main ceiling: the floors' outlines projected straight up onto it. The ceiling
+        spans the room as the floor does, so it is filled over the floor's footprint (also beyond its
+        own support's convex hull: a uniform ceiling, seen at a grazing angle, has little support),
+        where that joins its support and nothing was seen through it.
     """
 
     in_front: np.ndarray | None = None
@@ -99,10 +103,12 @@ class HiddenCues:
     v_range_m: tuple[float, float] | None = None
     recessed: np.ndarray | None = None
     bridge_m: float = 0.0
+    footprint: np.ndarray | None = None
 
     def any_cover(self) -> bool:
         return (self.in_front is not None and len(self.in_front) > 0) or \
-            (self.shadows is not None and any(len(s) for s in self.shadows)) or self.bridge_m > 0
+            (self.shadows is not None and any(len(s) for s in self.shadows)) or self.bridge_m > 0 or \
+            (self.footprint is not None and len(self.footprint) > 0)
 
 
 def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close_m: float = 0.08,
@@ -125,6 +131,10 @@ def support_outline(points_2d: np.ndarray, spacing_m: float | None = None, close
     lo, hi = p.min(axis=0), p.max(axis=0)
     if hidden is not None and hidden.v_range_m is not None:
         lo[1], hi[1] = min(lo[1], float(hidden.v_range_m[0])), max(hi[1], float(hidden.v_range_m[1]))
+    if hidden is not None and hidden.footprint is not None and len(hidden.footprint):
+        foot_ok = np.asarray(hidden.footprint, float)[np.isfinite(hidden.footprint).all(axis=1)]
+        if len(foot_ok):
+            lo, hi = np.minimum(lo, foot_ok.min(axis=0)), np.maximum(hi, foot_ok.max(axis=0))
     extent_px = (hi - lo) / cell + 2 * pad
     if extent_px.max() > _MAX_RASTER_PX:
         cell *= extent_px.max() / _MAX_RASTER_PX
@@ -230,6 +240,13 @@ def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, c
         if close_k > 1:  # a shadow begins a little off its occluder's edge: bridge that gap as in the support
             union = cv2.morphologyEx(union, cv2.MORPH_CLOSE,
                                      cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_k, close_k)))
+    if cues.footprint is not None and len(cues.footprint):
+        # the footprint's points are as dense as the floor's support: closed like the support
+        room = _footprint_raster(cues.footprint, mask.shape, origin, cell, foot)
+        if close_k > 1:
+            room = cv2.morphologyEx(room, cv2.MORPH_CLOSE,
+                                    cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_k, close_k)))
+        union |= room & not_seen_through
     if cues.bridge_m > 0:
         k = int(round(cues.bridge_m / cell))
         k += 1 - k % 2
