@@ -39,8 +39,8 @@ _FILL_MIN_GAP_M = 0.08
 #: a room wall in front of a wall-labelled plane within this angle of parallel to it stops that
 #: plane's filling down to the floor (the plane is recessed behind it: a window's back), degrees
 _RECESS_MAX_ANGLE_DEG = 30.0
-#: a ceiling takes the floor's footprint (HiddenCues.footprint) when |normal_z| is at least this
-#: (nearly horizontal: the floor's support then projects straight up onto it)
+#: the main ceiling takes the floors' footprint (HiddenCues.footprint) when |normal_z| is at least
+#: this (nearly horizontal: the floors' outlines then project straight up onto it)
 _VERTICAL_FOOTPRINT_NZ = 0.98
 #: at most this many keyframe cameras cast shadows onto a plane (spread evenly over the keyframes)
 _MAX_SHADOW_CAMERAS = 24

@@ -91,10 +91,10 @@ class HiddenCues:
     bridge_m: for a floor, a ceiling or a wall: gaps up to about this wide between parts of the support
         (a morphological close) are filled too, where nothing was seen behind them: one surface of the
         room, with a strip that no camera saw.
-    footprint: (F, 2), for the main ceiling: the floors' outlines projected straight up onto it. The ceiling
-        spans the room as the floor does, so it is filled over the floor's footprint (also beyond its
-        own support's convex hull: a uniform ceiling, seen at a grazing angle, has little support),
-        where that joins its support and nothing was seen through it.
+    footprint: (F, 2), for the main ceiling: points of the floors' outlines projected straight up
+        onto it. The ceiling spans the room as the floor does, so it is filled over that footprint
+        (also beyond its own support's convex hull: a uniform ceiling, seen at a grazing angle, has
+        little support), where that joins its support and nothing was seen through it.
     """
 
     in_front: np.ndarray | None = None
@@ -241,7 +241,7 @@ def _fill_hidden(mask: np.ndarray, origin: np.ndarray, cell: float, foot: int, c
             union = cv2.morphologyEx(union, cv2.MORPH_CLOSE,
                                      cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_k, close_k)))
     if cues.footprint is not None and len(cues.footprint):
-        # the footprint's points are as dense as the floor's support: closed like the support
+        # the footprint's points lie on every other cell of the floors' rasters: closed like the support
         room = _footprint_raster(cues.footprint, mask.shape, origin, cell, foot)
         if close_k > 1:
             room = cv2.morphologyEx(room, cv2.MORPH_CLOSE,
