@@ -335,9 +335,12 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
             return None
         return basis, outline
 
-    # the floors first (also those only in the context): their outlines are the ceilings' footprint
-    outlines = {int(p.id): outline_of(p) for p in list(planes) + others if p.label == "floor"}
-    room.floor_cells_m = _outline_cells_m([o for o in outlines.values() if o is not None])
+    # the floors first: their outlines are the main ceiling's footprint (when it is meshed here, the
+    # context's floors count too; they are outlined only then)
+    outlines = {int(p.id): outline_of(p) for p in planes if p.label == "floor"}
+    if any(int(p.id) == room.main_ceiling_id for p in planes):
+        floors = list(outlines.values()) + [outline_of(p) for p in others if p.label == "floor"]
+        room.floor_cells_m = _outline_cells_m([o for o in floors if o is not None])
     outlines.update({int(p.id): outline_of(p) for p in planes if p.label != "floor"})
     for plane in planes:
         if outlines.get(int(plane.id)) is None:
