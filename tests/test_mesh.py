@@ -301,7 +301,7 @@ def test_a_support_in_parts_keeps_every_large_part_in_one_mesh():
     assert not main_only.more_outlines and main_only.area == pytest.approx(1.2 * 1.6, abs=0.1)
     # the baked texture covers both parts, not the gap between them
     texels = _plane_texels(mesh, MeshConfig(texel_size_m=0.02))
-    covered = len(texels.rows) * 0.02 ** 2
+    covered = int(texels.mask.sum()) * 0.02 ** 2
     assert 2.0 * 1.6 * 0.95 < covered < 2.0 * 1.6 * 1.25, covered
     # planes.json: the main part as boundary, the other under parts
     class Result:

@@ -348,3 +348,49 @@ def test_a_view_that_sees_only_the_second_part_of_a_plane_textures_it():
     bake_textures([mesh], seq, [0], MeshConfig(texel_size_m=0.02))
     blue = (mesh.image[..., 2] > 150) & (mesh.image[..., 0] < 80)
     assert blue.sum() > 0.5 * (1.2 * 2.0) / 0.02 ** 2 * 0.5, blue.sum()   # most of the seen part's texels
+
+
+@pytest.mark.parametrize("with_depth", [False, True])
+def test_the_warp_of_a_view_gives_the_colours_and_weights_of_projecting_each_texel(with_depth):
+    """A view's contribution to a plane's texels comes from one perspective warp of the plane's
+    pixels. Texel by texel it must agree with projecting each texel's 3-D centre into the view
+    (which texels it sees, their colours and their blend weights), also at an oblique angle and
+    with sensor depth."""
+    from planarrecon_blender.core.texture import bake
+
+    quads = room_scene(seed=0)
+    planes = planes_from_quads(quads)
+    meshes = build_plane_meshes(planes, MeshConfig())
+    seq = MemorySequence(quads, orbit_poses(KEYFRAMES), W, H, with_depth=with_depth)
+    cfg = MeshConfig()
+    texels = [bake._plane_texels(m, cfg) for m in meshes]
+    frames = [t.frame for t in texels]
+    compared = 0
+    for k in (0, 5):
+        frame = seq.frame(k)
+        view = bake._view_context(frame, meshes, frames, cfg, with_feather=True)
+        for pi, p in enumerate(texels):
+            # the per-texel reference over every texel of the plane to bake
+            rows, cols = np.nonzero(p.mask)
+            uc, vc = p.layout.texel_centres()
+            pts = (p.frame.origin + uc[cols, None] * p.frame.u_axis + vc[rows, None] * p.frame.v_axis).astype(np.float32)
+            seen, col, x, y, cos, dist, _ = bake._observe(view, frame.color, pts, pi, p.frame.front, cfg)
+            fe = view.feather[y.astype(int), x.astype(int)]
+            ref_w = np.zeros(p.mask.shape, np.float32)
+            ref_w[rows[seen], cols[seen]] = (cos / np.maximum(dist, 0.05)) ** (2 * cfg.blend_power) * fe
+            ref_c = np.zeros(p.mask.shape + (3,), np.float32)
+            ref_c[rows[seen], cols[seen]] = col
+            p.sums[:] = 0
+            bake._blend_view(p, pi, view, np.ones(3), 1.0, cfg)
+            got_w = p.sums[..., 3]
+            both = (ref_w > 0) & (got_w > 0)
+            either = (ref_w > 0) | (got_w > 0)
+            if either.sum() < 50:
+                continue
+            compared += 1
+            assert both.sum() >= 0.99 * either.sum(), (k, pi, both.sum(), either.sum())
+            np.testing.assert_allclose(got_w[both], ref_w[both], rtol=2e-3)
+            got_c = p.sums[both, :3] / got_w[both, None]
+            assert np.abs(got_c - ref_c[both]).mean() < 0.5
+            assert np.percentile(np.abs(got_c - ref_c[both]), 99) < 4.0
+    assert compared >= 4

@@ -14,7 +14,11 @@ views that see it.
   compensation), solved before the blend.
 - Texels no view saw (and the image margin) are filled by push-pull interpolation.
 
-Texel 3-D points are the texel centres of each plane's image on its plane (core/mesh/uv.py).
+Texels are the texel centres of each plane's image on its plane (core/mesh/uv.py). They lie on the
+plane, so their projection into a view is a homography of the texel grid: each (plane, view) pair is
+one OpenCV perspective warp of the view's pixels of that plane (colour premultiplied by the plane's
+pixel mask, so the bilinear taps that fall on other planes drop out) into the box of texels the view
+can see. The exposure gains use the coarse texels' 3-D points, projected one by one.
 """
 
 from __future__ import annotations
@@ -49,17 +53,17 @@ _DEPTH_EDGE_M = 0.08
 
 @dataclass
 class _PlaneTexels:
-    """Baking state of one plane: its layout, the 3-D centres of the texels to bake and accumulators."""
+    """Baking state of one plane: its layout, which texels to bake, the coarse texels' 3-D centres
+    (for the exposure gains) and the blend's accumulators, one entry per texel of the layout."""
 
     layout: TextureLayout
     frame: MeshFrame
-    rows: np.ndarray            # (T,) texel rows, sorted
-    cols: np.ndarray            # (T,) texel columns
-    points: np.ndarray          # (T, 3) float32 world metres
-    coarse: np.ndarray          # (T,) bool: texels used for the exposure gains
+    mask: np.ndarray            # (H, W) bool: texels to bake
+    rows: np.ndarray            # (C,) coarse texel rows, sorted
+    cols: np.ndarray            # (C,) coarse texel columns
+    points: np.ndarray          # (C, 3) float32 world metres of the coarse texels
     outer: np.ndarray           # (K, 3) convex ring around all parts' outlines, world metres
-    colour_sum: np.ndarray      # (T, 3) float32
-    weight_sum: np.ndarray      # (T,) float32
+    sums: np.ndarray            # (H, W, 4) float32: weighted colour (RGB) and weight
     front_weight: float = 0.0
     back_weight: float = 0.0
 
@@ -95,16 +99,18 @@ def _plane_texels(mesh: PlaneMesh, config: MeshConfig) -> _PlaneTexels:
     if _BAKE_MARGIN_PX > 0:
         k = 2 * _BAKE_MARGIN_PX + 1
         mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
-    rows, cols = np.nonzero(mask)  # row-major: sorted by row
+    mask = mask.astype(bool)
+    stride = max(1, int(round(_GAIN_SPACING_M / layout.texel_m)))
+    coarse = np.zeros_like(mask)
+    coarse[::stride, ::stride] = mask[::stride, ::stride]
+    rows, cols = np.nonzero(coarse)  # row-major: sorted by row
     uc, vc = layout.texel_centres()
     pts2 = np.stack([uc[cols], vc[rows]], axis=1)
     points = (fr.origin + pts2[:, :1] * fr.u_axis + pts2[:, 1:] * fr.v_axis).astype(np.float32)
-    stride = max(1, int(round(_GAIN_SPACING_M / layout.texel_m)))
-    coarse = (rows % stride == 0) & (cols % stride == 0)
-    T = len(rows)
-    return _PlaneTexels(layout=layout, frame=fr, rows=rows.astype(np.int32), cols=cols.astype(np.int32),
-                        points=points, coarse=coarse, outer=fr.origin + outer[:, :1] * fr.u_axis + outer[:, 1:] * fr.v_axis,
-                        colour_sum=np.zeros((T, 3), np.float32), weight_sum=np.zeros(T, np.float32))
+    H, W = mask.shape
+    return _PlaneTexels(layout=layout, frame=fr, mask=mask, rows=rows.astype(np.int32), cols=cols.astype(np.int32),
+                        points=points, outer=fr.origin + outer[:, :1] * fr.u_axis + outer[:, 1:] * fr.v_axis,
+                        sums=np.zeros((H, W, 4), np.float32))
 
 
 def _downscaled(frame: Frame, max_width_px: int) -> Frame:
@@ -163,23 +169,36 @@ def _view_context(frame: Frame, meshes: list[PlaneMesh], frames: list[MeshFrame]
                         clip_planes=frustum_planes(frame.K_color, w, h))
 
 
-def _texels_in_view(p: _PlaneTexels, view: _ViewContext, subset: np.ndarray | None = None) -> np.ndarray:
-    """Indices of the plane's texels inside the bounding box of the part of the plane the view's
-    frustum can see (empty when none)."""
+def _visible_part(p: _PlaneTexels, view: _ViewContext) -> np.ndarray | None:
+    """The part of the plane's outer ring the view's frustum can see, in camera coordinates
+    (K, 3), or None."""
     pc = (p.outer - view.c) @ view.R
     poly = clip_polygon(pc, view.clip_planes)
-    if len(poly) < 3:
+    return poly if len(poly) >= 3 else None
+
+
+def _texture_box(p: _PlaneTexels, view: _ViewContext, poly_cam: np.ndarray) -> tuple[int, int, int, int]:
+    """Texel rows r0:r1 and columns c0:c1 (clipped to the layout, maybe empty) around the texture
+    image of a visible part ``poly_cam`` (camera coordinates), two texels wider on every side."""
+    pix = p.layout.to_pixels(p.frame.to_2d(poly_cam @ view.R.T + view.c))
+    c0 = max(int(np.floor(pix[:, 0].min())) - 2, 0)
+    c1 = min(int(np.ceil(pix[:, 0].max())) + 3, p.layout.width)
+    r0 = max(int(np.floor(pix[:, 1].min())) - 2, 0)
+    r1 = min(int(np.ceil(pix[:, 1].max())) + 3, p.layout.height)
+    return r0, r1, c0, c1
+
+
+def _texels_in_view(p: _PlaneTexels, view: _ViewContext) -> np.ndarray:
+    """Indices of the plane's coarse texels inside the texture box of the part of the plane the
+    view's frustum can see (empty when none)."""
+    poly = _visible_part(p, view)
+    if poly is None:
         return np.zeros(0, np.int64)
-    pix = p.layout.to_pixels(p.frame.to_2d(poly @ view.R.T + view.c))
-    c0, c1 = np.floor(pix[:, 0].min()) - 2, np.ceil(pix[:, 0].max()) + 2
-    r0, r1 = np.floor(pix[:, 1].min()) - 2, np.ceil(pix[:, 1].max()) + 2
-    lo, hi = np.searchsorted(p.rows, r0, "left"), np.searchsorted(p.rows, r1, "right")
+    r0, r1, c0, c1 = _texture_box(p, view, poly)
+    lo, hi = np.searchsorted(p.rows, r0, "left"), np.searchsorted(p.rows, r1, "left")
     idx = np.arange(lo, hi)
     cols = p.cols[lo:hi]
-    keep = (cols >= c0) & (cols <= c1)
-    if subset is not None:
-        keep &= subset[lo:hi]
-    return idx[keep]
+    return idx[(cols >= c0) & (cols < c1)]
 
 
 def _sample_plane(image: np.ndarray, index: np.ndarray, plane: int, x: np.ndarray, y: np.ndarray):
@@ -239,6 +258,115 @@ def _observe(view: _ViewContext, image: np.ndarray, pts: np.ndarray, plane: int,
     col, ok = _sample_plane(image, view.index, plane, x[keep], y[keep])
     sel = np.flatnonzero(keep)[ok]
     return idx[sel], col[ok], x[sel], y[sel], cos[sel], dist[sel], side[sel] < 0
+
+
+def _texel_to_camera(p: _PlaneTexels, view: _ViewContext, r0: int, c0: int) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, P0): camera coords (3,) of the texel (r0 + i, c0 + j)'s centre are Q @ [j, i, 1]
+    (Q (3, 3)); its world point is P0 + j * Q_world[:, 0] + i * Q_world[:, 1] (texels lie on the
+    plane, so the projection of the texel grid into a view is a homography)."""
+    lay, fr = p.layout, p.frame
+    t = lay.texel_m
+    along_cols = t * fr.u_axis                       # world metres per texel column
+    along_rows = -t * fr.v_axis                      # rows run down the image, v up
+    u0 = lay.origin_m[0] + (c0 + 0.5) * t
+    v0 = lay.origin_m[1] + (lay.height - r0 - 0.5) * t
+    P0 = fr.origin + u0 * fr.u_axis + v0 * fr.v_axis
+    Q_world = np.stack([along_cols, along_rows, P0 - view.c], axis=1)
+    return view.R.T @ Q_world, np.stack([along_cols, along_rows, P0], axis=1)
+
+
+def _pixel_homography(K: np.ndarray, Q: np.ndarray, x0: float = 0.0, y0: float = 0.0) -> np.ndarray:
+    """The 3x3 map from texel offsets [j, i, 1] to OpenCV pixel coords (centres at integers) of an
+    image crop whose corner pixel is (x0, y0), for intrinsics K (pixel centres at +0.5)."""
+    Kc = np.array([[K[0, 0], 0.0, K[0, 2] - 0.5 - x0], [0.0, K[1, 1], K[1, 2] - 0.5 - y0], [0.0, 0.0, 1.0]])
+    return Kc @ Q
+
+
+def _power(x: np.ndarray, exponent: float) -> np.ndarray:
+    """x ** exponent, by repeated squaring when the exponent is a small whole number (much faster)."""
+    e = float(exponent)
+    if not (e.is_integer() and 1 <= e <= 16):
+        return np.power(x, np.float32(e))
+    n, base, out = int(e), x, None
+    while n:
+        if n & 1:
+            out = base.copy() if out is None else out * base
+        n >>= 1
+        if n:
+            base = base * base
+    return out
+
+
+def _blend_view(p: _PlaneTexels, plane: int, view: _ViewContext, gain: np.ndarray, sharp_weight: float,
+                config: MeshConfig) -> None:
+    """Add one view's weighted colours to the plane's accumulators: the plane's texel box in view
+    is warped out of the image by the plane's homography, using only the pixels that show this
+    plane (a texel counts where at least half of its bilinear weight falls on them)."""
+    poly = _visible_part(p, view)
+    if poly is None:
+        return
+    r0, r1, c0, c1 = _texture_box(p, view, poly)
+    if r1 <= r0 or c1 <= c0 or not p.mask[r0:r1, c0:c1].any():
+        return
+    frame = view.frame
+    K = np.asarray(frame.K_color, float)
+    h, w = view.index.shape
+    # the image crop around the visible part (2 pixels wider): every pixel of the plane lies in it
+    px = K[0, 0] * poly[:, 0] / poly[:, 2] + K[0, 2]
+    py = K[1, 1] * poly[:, 1] / poly[:, 2] + K[1, 2]
+    x0, x1 = max(int(np.floor(px.min())) - 2, 0), min(int(np.ceil(px.max())) + 3, w)
+    y0, y1 = max(int(np.floor(py.min())) - 2, 0), min(int(np.ceil(py.max())) + 3, h)
+    if x1 <= x0 or y1 <= y0:
+        return
+    own = (view.index[y0:y1, x0:x1] == plane).view(np.uint8)
+    if not own.any():
+        return
+    crop = frame.color[y0:y1, x0:x1]
+    rgbm = cv2.merge([cv2.bitwise_and(crop, crop, mask=own), own * np.uint8(255)]).astype(np.float32)
+    Q, Pw = _texel_to_camera(p, view, r0, c0)
+    size = (c1 - c0, r1 - r0)
+    inverse = cv2.WARP_INVERSE_MAP
+    sampled = cv2.warpPerspective(rgbm, _pixel_homography(K, Q, x0, y0), size, flags=cv2.INTER_LINEAR | inverse,
+                                  borderMode=cv2.BORDER_REPLICATE)
+    # the feather is 0 outside the image (and at least 0.02 inside): the in-image test
+    feather = cv2.warpPerspective(view.feather, _pixel_homography(K, Q), size, flags=cv2.INTER_NEAREST | inverse,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    jj = np.arange(size[0], dtype=np.float32)[None, :]
+    ii = np.arange(size[1], dtype=np.float32)[:, None]
+    # squared distance to the camera: |P0 - c + j a + i b|^2 (a, b: the texel steps, world metres)
+    a, b, d0 = Pw[:, 0], Pw[:, 1], Pw[:, 2] - view.c
+    dist2 = (jj * np.float32(2 * (d0 @ a)) + jj * jj * np.float32(a @ a)) + (
+        np.float32(d0 @ d0) + ii * np.float32(2 * (d0 @ b)) + ii * ii * np.float32(b @ b))
+    if abs(a @ b) > 1e-9 * (a @ a):  # the plane frame's axes are orthogonal; in case they are not
+        dist2 = dist2 + np.float32(2 * (a @ b)) * jj * ii
+    side = float((view.c - Pw[:, 2]) @ p.frame.front)               # the same for every texel of the plane
+    m = sampled[..., 3] * np.float32(1 / 255)
+    # cos(view angle) = |side| / distance
+    valid = (side * side >= config.min_view_cosine ** 2 * dist2) & (feather > 0) & (m >= 0.5) & p.mask[r0:r1, c0:c1]
+    z_corners = Q[2, 2] + Q[2, 0] * np.array([0, size[0] - 1])[:, None] + Q[2, 1] * np.array([0, size[1] - 1])[None, :]
+    if z_corners.min() <= 0.01:  # depth along the camera axis is affine on the plane
+        valid &= (Q[2, 0] * jj + Q[2, 1] * ii + Q[2, 2]) > 0.01
+    if frame.depth_m is not None:  # the sensor saw this surface, not another in front of it
+        z = Q[2, 0] * jj + Q[2, 1] * ii + Q[2, 2]
+        Ks = np.asarray(frame.K_depth if frame.K_depth is not None else K, float)
+        ds = cv2.warpPerspective(np.asarray(frame.depth_m, np.float32), _pixel_homography(Ks, Q), size,
+                                 flags=cv2.INTER_NEAREST | inverse, borderMode=cv2.BORDER_REPLICATE)
+        valid &= (ds <= 0) | (np.abs(z - ds) <= config.occlusion_tolerance_m + 0.02 * z)
+    if not valid.any():
+        return
+    # (cos / max(distance, 5 cm))^2, raised to the blend power
+    geom = np.float32(side * side) / (dist2 * np.maximum(dist2, np.float32(0.05 ** 2)))
+    wgt = _power(geom, config.blend_power)
+    wgt *= feather
+    wgt *= np.float32(sharp_weight)
+    wgt[~valid] = 0
+    scale = wgt / np.maximum(m, np.float32(1e-6))   # colour = sampled RGB / sampled mask
+    g = np.asarray(gain, np.float32)
+    p.sums[r0:r1, c0:c1] += sampled * cv2.merge([scale * g[0], scale * g[1], scale * g[2], scale * np.float32(1 / 255)])
+    if side < 0:
+        p.back_weight += float(wgt.sum())
+    else:
+        p.front_weight += float(wgt.sum())
 
 
 def solve_gains(colours: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -303,13 +431,11 @@ def bake_textures(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_ind
     keys = [int(k) for k in keyframe_indices]
     # pass 1: sharpness and coarse colours for the exposure gains
     sharp = np.ones(len(keys))
-    coarse_pos = []  # per plane: position of each coarse texel in the stacked coarse arrays
+    coarse_pos = []  # per plane: position of its first coarse texel in the stacked coarse arrays
     start = 0
     for p in planes:
-        pos = np.full(len(p.points), -1, np.int64)
-        pos[p.coarse] = np.arange(start, start + int(p.coarse.sum()))
-        start += int(p.coarse.sum())
-        coarse_pos.append(pos)
+        coarse_pos.append(start)
+        start += len(p.rows)
     gains = np.ones((len(keys), 3))
     need_gains = config.exposure_compensation and len(keys) > 1 and start > 0
     if need_gains:
@@ -324,12 +450,12 @@ def bake_textures(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_ind
         view = _view_context(small, meshes, frames, config, with_feather=False)
         blurred = cv2.GaussianBlur(small.color, (0, 0), 1.0)
         for pi, p in enumerate(planes):
-            idx = _texels_in_view(p, view, subset=p.coarse)
+            idx = _texels_in_view(p, view)
             if len(idx) == 0:
                 continue
             seen, col, *_ = _observe(view, blurred, p.points[idx], pi, p.frame.front, config)
             ok = (col.max(axis=1) < 250) & (col.min(axis=1) > 5)  # no clipped pixels
-            sel = coarse_pos[pi][idx[seen][ok]]
+            sel = coarse_pos[pi] + idx[seen][ok]
             C[vi, sel] = np.round(col[ok]).astype(np.uint8)
             S[vi, sel] = True
     if need_gains:
@@ -340,32 +466,17 @@ def bake_textures(meshes: list[PlaneMesh], sequence: FrameSequence, keyframe_ind
     for vi, k in enumerate(keys):
         frame = sequence.frame(k)
         view = _view_context(frame, meshes, frames, config, with_feather=True)
-        h, w = frame.color.shape[:2]
-        gain = gains[vi].astype(np.float32)
         for pi, p in enumerate(planes):
-            idx = _texels_in_view(p, view)
-            if len(idx) == 0:
-                continue
-            seen, col, x, y, cos, dist, back = _observe(view, frame.color, p.points[idx], pi, p.frame.front, config)
-            if len(seen) == 0:
-                continue
-            idx = idx[seen]
-            geom = (cos / np.maximum(dist, 0.05)) ** 2
-            fe = view.feather[np.clip(y.astype(np.int64), 0, h - 1), np.clip(x.astype(np.int64), 0, w - 1)]
-            wgt = ((geom ** config.blend_power) * fe * sharp_weight[vi]).astype(np.float32)
-            p.colour_sum[idx] += col * gain * wgt[:, None]
-            p.weight_sum[idx] += wgt
-            p.back_weight += float(wgt[back].sum())
-            p.front_weight += float(wgt[~back].sum())
+            _blend_view(p, pi, view, gains[vi], float(sharp_weight[vi]), config)
     for m, p in zip(meshes, planes):
-        H, W = p.layout.height, p.layout.width
-        colour = np.zeros((H, W, 3), np.float32)
-        weight = np.zeros((H, W), np.float32)
-        seen = p.weight_sum > 0
-        colour[p.rows[seen], p.cols[seen]] = p.colour_sum[seen] / p.weight_sum[seen, None]
-        weight[p.rows[seen], p.cols[seen]] = 1.0
+        weight_sum = p.sums[..., 3]
+        seen = (weight_sum > 0) & p.mask
+        weight = seen.astype(np.float32)
+        colour = np.zeros(p.sums.shape[:2] + (3,), np.float32)
+        colour[seen] = p.sums[seen, :3] / weight_sum[seen, None]
         filled = push_pull_fill(colour, weight)
         m.image = np.clip(np.round(filled), 0, 255).astype(np.uint8)
         if p.back_weight > p.front_weight:
             m.faces = np.ascontiguousarray(np.asarray(m.faces)[:, ::-1])
-        log.debug("plane %d: %dx%d texels, %.0f%% seen", m.plane_id, W, H, 100.0 * seen.mean() if len(seen) else 0)
+        log.debug("plane %d: %dx%d texels, %.0f%% of those to bake seen", m.plane_id, p.layout.width,
+                  p.layout.height, 100.0 * seen.sum() / max(int(p.mask.sum()), 1))
