@@ -169,8 +169,9 @@ def _striped(quad, band_m: float):
 
 def test_walls_that_rest_on_their_texture_vote_for_the_ceiling_when_striped_walls_hide_its_edge():
     """Side walls striped every 6 cm have steps at every height, so the walls' summed top-edge curve
-    shows no clear step and a ceiling 6 cm too low stays. The back wall's offset rests on its own
-    texture (the caller's skip): its own curve has a clear step at the true height, and it wins."""
+    shows no clear step. The back wall's offset rests on its own texture (the caller's skip): its own
+    curve has a clear step at the true height, and it wins; so it does as the best-supported wall with
+    a clear step when no wall is known to be textured."""
     quads = room_scene(seed=3, size=(4.0, 5.0, 2.5), table=False, textureless_walls=False)
     sides = (_face(quads, 0, 1.0, 0.0), _face(quads, 0, -1.0, 4.0))
     quads = [_striped(q, 0.06) if any(q is s for s in sides) else q for q in quads]
@@ -180,10 +181,12 @@ def test_walls_that_rest_on_their_texture_vote_for_the_ceiling_when_striped_wall
     rng = np.random.default_rng(3)
     planes = [fragment_plane_on(q, 0.0, rng) for q in (back, left, right, floor)] + \
         [fragment_plane_on(ceiling, 0.06, rng)]                       # 6 cm below the true 2.5 m
-    (*_, stays), (*_, report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
-    assert stays is planes[4] and report.shift_m == 0.0
+    # the striped walls have no clear step of their own, so the back wall decides: by its texture
+    # (the caller's skip), or, without one, as the best-supported wall with a clear step
     (*_, moved), (*_, report) = refine_wall_offsets(planes, views, EdgeRefineConfig(),
                                                    skip=[True, True, True, False, False])
+    assert abs(float(np.median(moved.points[:, 2])) - 2.5) < 0.015, report
+    (*_, moved), (*_, report) = refine_wall_offsets(planes, views, EdgeRefineConfig())
     assert abs(float(np.median(moved.points[:, 2])) - 2.5) < 0.015, report
 
 
@@ -211,3 +214,32 @@ def test_textured_walls_vote_takes_the_weighted_median_of_clear_steps():
     at_current = wall(15, 100.0, base=40.0)                            # 2.5 x its median: no vote of its own
     assert textured_walls_vote(heights, [big, at_current], [5000, 5000], 15, config) is None
     assert textured_walls_vote(heights, [big, wall(15, 30.0, base=20.0)], [5000, 5000], 15, config) == pytest.approx(2.6)
+
+
+def test_the_best_supported_wall_with_a_clear_step_gives_the_ceiling():
+    """Walls placed off their offsets see the ceiling edge at wrong heights: when the sum shows no
+    clear step, the wall with the most points among those with a clear step of their own decides,
+    unless its own curve at the current height is nearly as strong."""
+    from planarrecon_blender.core.detect.edge_refine import best_supported_wall_height
+
+    config = EdgeRefineConfig()
+    heights = 2.4 + 0.01 * np.arange(31)                             # current height 2.55 at index 15
+    count = np.full(31, 5.0)
+
+    def wall(peak: int, contrast: float, base: float = 10.0, at_current: float | None = None):
+        c = np.full(31, base)
+        c[peak] = contrast
+        if at_current is not None:
+            c[15] = at_current
+        return c * count, count
+
+    near, far, blurred = wall(20, 70.0), wall(8, 90.0), wall(3, 30.0, base=20.0)   # blurred: 1.5 x its median
+    # the wall with the most points wins, whatever its contrast; one without a clear step never does
+    assert best_supported_wall_height(heights, [near, far, blurred], [5000, 2000, 9000], 15, config) == pytest.approx(2.6)
+    assert best_supported_wall_height(heights, [near, far], [2000, 5000], 15, config) == pytest.approx(2.48)
+    assert best_supported_wall_height(heights, [blurred], [9000], 15, config) is None
+    # its own step at the current height is more than 1 / ceiling_min_gain of the peak: no move
+    assert best_supported_wall_height(heights, [wall(20, 70.0, at_current=50.0)], [5000], 15, config) is None
+    assert best_supported_wall_height(heights, [wall(20, 70.0, at_current=40.0)], [5000], 15, config) == pytest.approx(2.6)
+    # unseen walls (no counts) are skipped
+    assert best_supported_wall_height(heights, [(np.zeros(31), np.zeros(31))], [5000], 15, config) is None

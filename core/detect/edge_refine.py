@@ -32,7 +32,9 @@ where those edges, projected into the fragment's keyframes, show the strongest c
    wall has colour steps at many heights, which can hide the top edge in the walls' sum; but its offset
    rests on its own texture, while a uniform wall's comes from these edges (and so from the ceiling's
    height). So when the sum shows no clear step, each textured wall with a clear step of its own votes
-   for that height (``textured_walls_vote``).
+   for that height (``textured_walls_vote``); and when none does, the wall with the most support
+   points among those with a clear step of their own decides (``best_supported_wall_height``): walls
+   placed off their true offset see the edge at a wrong height and blur the sum.
 
 Only walls without photometric evidence are tried (the caller's ``skip``). Planes are
 ``normal . x + offset = 0`` with the normal on the observed side, world metres, z up; poses
@@ -324,6 +326,30 @@ def textured_walls_vote(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np
     return height if summed[k] >= config.ceiling_min_gain * summed[k0] else None
 
 
+def best_supported_wall_height(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np.ndarray]],
+                               n_points: list[int], k0: int, config: EdgeRefineConfig) -> float | None:
+    """The ceiling's height from the top edge of the best-supported wall, or None.
+
+    When the walls' summed curve shows no clear step, the walls often disagree: a wall placed off its
+    true offset (a far wall the stereo put too near, two parallel walls merged into one plane, a
+    furniture front taken for a wall) sees the real ceiling edge at a wrong height, higher or lower by
+    the offset error times the edge's height above the camera over the distance, and blurs the sum.
+    The wall with the most support points is the one most likely placed right, so among the walls
+    whose own curve has a clear step (the tests of the sum, ``_clear_peak``), the one with the most
+    points gives the height, when its own curve there is at least ceiling_min_gain times that at the
+    current height (index k0)."""
+    best = None
+    for (total, count), n in zip(curves, n_points):
+        own = total / np.maximum(count, 1)
+        k = _clear_peak(own, count > 0, -1, config)
+        if k is not None and (best is None or n > best[0]):
+            best = (n, k, own)
+    if best is None:
+        return None
+    _, k, own = best
+    return float(heights_m[k]) if own[k] >= config.ceiling_min_gain * own[k0] else None
+
+
 def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views: list[GrayViews],
                           config: EdgeRefineConfig, textured: list[bool] | None = None) -> float | None:
     """The ceiling's height (world z, metres) within +-ceiling_search_m of ``ceiling_z_m`` where the top
@@ -331,7 +357,8 @@ def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views:
     wall's line, averaged over the walls and keyframes that see it), or None when that step is not clear
     (see EdgeRefineConfig) or nothing sees the lines. ``textured``: per wall, True when its offset
     rests on its own texture; when the sum shows no clear step, those walls vote
-    (``textured_walls_vote``)."""
+    (``textured_walls_vote``), and when they give nothing, the best-supported wall with a clear step
+    decides (``best_supported_wall_height``)."""
     if config.ceiling_search_m <= 0 or not walls:
         return None
     heights = ceiling_z_m + np.arange(-config.ceiling_search_m, config.ceiling_search_m + 1e-9, config.step_m)
@@ -344,11 +371,14 @@ def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views:
     k = _clear_peak(total / np.maximum(count, 1), count > 0, k0, config)
     if k is not None:
         return float(heights[k])
-    if textured is None or not any(textured):
-        return None
-    chosen = [i for i, t in enumerate(textured) if t]
-    return textured_walls_vote(heights, [curves[i] for i in chosen], [len(walls[i].points) for i in chosen],
-                               k0, config)
+    height = None
+    if textured is not None and any(textured):
+        chosen = [i for i, t in enumerate(textured) if t]
+        height = textured_walls_vote(heights, [curves[i] for i in chosen], [len(walls[i].points) for i in chosen],
+                                     k0, config)
+    if height is None:
+        height = best_supported_wall_height(heights, curves, [len(w.points) for w in walls], k0, config)
+    return height
 
 
 def refine_wall_offsets(planes: list[FragmentPlane], views: list[GrayViews], config: EdgeRefineConfig,
