@@ -11,6 +11,12 @@ import numpy as np
 
 #: a floor (ceiling) is within this height of the lowest (highest) large up- (down-) facing plane, metres
 FLOOR_CEILING_TOLERANCE_M = 0.15
+#: a smaller down-facing plane (at least SMALL_CEILING_MIN_AREA_M2) is the ceiling when the room has no
+#: large one, it is the highest, and it lies at least this far above the floor, metres: a uniform
+#: ceiling seen from eye height often has little support (RGB-only stereo), while the undersides of
+#: tables and shelves lie lower
+SMALL_CEILING_MIN_ABOVE_FLOOR_M = 2.0
+SMALL_CEILING_MIN_AREA_M2 = 0.1
 #: the labels of the surfaces that bound the room (the others are furniture and fittings)
 ROOM_SURFACE_LABELS = frozenset({"floor", "ceiling", "wall"})
 #: the room's level surfaces: each is one continuous surface across the room
@@ -23,7 +29,9 @@ def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list
 
     horizontal / vertical: normal within ``angle_deg`` of +-z / of the xy plane. floor: facing up,
     within FLOOR_CEILING_TOLERANCE_M of the lowest up-facing plane of at least ``min_area_m2``;
-    ceiling: facing down, likewise at the highest; wall: vertical with at least ``wall_min_area_m2``;
+    ceiling: facing down, likewise at the highest (or, when no down-facing plane is that large, the
+    highest of at least SMALL_CEILING_MIN_AREA_M2 that lies SMALL_CEILING_MIN_ABOVE_FLOOR_M or more above
+    the floor); wall: vertical with at least ``wall_min_area_m2``;
     horizontal: any other up- or down-facing plane; other: the rest.
     """
     if len(normals) == 0:
@@ -39,11 +47,16 @@ def label_planes(normals: list[np.ndarray], offsets: list[float], areas_m2: list
     large = area >= min_area_m2
     labels = np.full(len(n), "other", dtype=object)
     labels[up | down] = "horizontal"
+    floor_z = None
     if (up & large).any():
         floor_z = np.nanmin(height[up & large])
         labels[up & (height <= floor_z + FLOOR_CEILING_TOLERANCE_M)] = "floor"
-    if (down & large).any():
-        ceil_z = np.nanmax(height[down & large])
+    ceiling_like = down & large
+    if not ceiling_like.any() and floor_z is not None:
+        with np.errstate(invalid="ignore"):
+            ceiling_like = down & (area >= SMALL_CEILING_MIN_AREA_M2) & (height >= floor_z + SMALL_CEILING_MIN_ABOVE_FLOOR_M)
+    if ceiling_like.any():
+        ceil_z = np.nanmax(height[ceiling_like])
         labels[down & (height >= ceil_z - FLOOR_CEILING_TOLERANCE_M)] = "ceiling"
     labels[vertical & (area >= wall_min_area_m2)] = "wall"
     return [str(x) for x in labels]

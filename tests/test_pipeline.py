@@ -369,6 +369,26 @@ def test_label_planes():
     assert label_planes([]) == []
 
 
+def test_a_small_ceiling_piece_high_above_the_floor_is_the_ceiling():
+    """RGB-only stereo often gives a uniform ceiling little support: the highest down-facing plane
+    2 m or more above the floor is the ceiling when no down-facing plane is large; a shelf's or a
+    table's underside is not, nor a small piece below a large ceiling."""
+    from planarrecon_blender.core.labels import label_planes as label
+
+    up, down, wall = (0, 0, 1.0), (0, 0, -1.0), (1.0, 0, 0)
+    # floor, a ceiling strip of 0.3 m2 at 3.4 m, a shelf underside at 1.9 m, a table underside at 0.7 m
+    normals = [up, down, down, down, wall]
+    assert label([*normals], [0.0, 3.4, 1.9, 0.7, 0.0], [10.0, 0.3, 0.4, 0.4, 6.0]) == \
+        ["floor", "ceiling", "horizontal", "horizontal", "wall"]
+    # nothing 2 m above the floor: no ceiling; a speck below the smallest size: none either
+    assert "ceiling" not in label([up, down], [0.0, 1.9], [10.0, 0.4])
+    assert "ceiling" not in label([up, down], [0.0, 3.4], [10.0, 0.05])
+    # without a floor there is nothing to measure the height from
+    assert "ceiling" not in label([down], [3.4], [0.3])
+    # a large ceiling decides as before: the small piece 0.5 m under it stays horizontal
+    assert label([up, down, down], [0.0, 3.4, 2.9], [10.0, 5.0, 0.3]) == ["floor", "ceiling", "horizontal"]
+
+
 def _read_ply(path):
     data = Path(path).read_bytes()
     head, body = data.split(b"end_header\n", 1)
