@@ -243,3 +243,30 @@ def test_the_best_supported_wall_with_a_clear_step_gives_the_ceiling():
     assert best_supported_wall_height(heights, [wall(20, 70.0, at_current=40.0)], [5000], 15, config) == pytest.approx(2.6)
     # unseen walls (no counts) are skipped
     assert best_supported_wall_height(heights, [(np.zeros(31), np.zeros(31))], [5000], 15, config) is None
+
+
+def test_the_ceiling_stays_where_the_best_supported_wall_steps_even_if_a_small_textured_wall_votes():
+    """The walls' sum peaks at the current height but not clearly; a small textured plane (a piece
+    of furniture) steps 9 cm lower. The large wall steps at the current height too, so the ceiling
+    stays; without the large wall the textured plane's vote moves it."""
+    from planarrecon_blender.core.detect.edge_refine import ceiling_height_from_curves
+
+    config = EdgeRefineConfig()
+    heights = 2.8 + 0.01 * np.arange(31)                             # current height 2.95 at index 15
+    count = np.full(31, 5.0)
+
+    def wall(peak: int, contrast: float, base: float = 10.0):
+        c = np.full(31, base)
+        c[peak - 1:peak + 2] = [0.6 * contrast, contrast, 0.6 * contrast]
+        return c * count, count
+
+    large, small = wall(15, 80.0), wall(6, 60.0)
+    flat = (np.full(31, 38.0) * count, count)                        # a uniform wall: no step of its own
+    curves, n_points = [large, small, flat], [5000, 240, 3000]
+    assert ceiling_height_from_curves(heights, curves, n_points, [False, True, False], 15, config) is None
+    assert ceiling_height_from_curves(heights, [small, flat], [240, 3000], [True, False], 15, config) == \
+        pytest.approx(2.86)
+    # the large wall stepping elsewhere: it decides (the small one is outvoted by support, not texture)
+    moved = [wall(21, 80.0), small, flat]
+    assert ceiling_height_from_curves(heights, moved, n_points, [False, False, False], 15, config) == \
+        pytest.approx(3.01)

@@ -34,7 +34,8 @@ where those edges, projected into the fragment's keyframes, show the strongest c
    height). So when the sum shows no clear step, each textured wall with a clear step of its own votes
    for that height (``textured_walls_vote``); and when none does, the wall with the most support
    points among those with a clear step of their own decides (``best_supported_wall_height``): walls
-   placed off their true offset see the edge at a wrong height and blur the sum.
+   placed off their true offset see the edge at a wrong height and blur the sum. Neither moves the
+   ceiling when that best-supported wall finds the current height about as good.
 
 Only walls without photometric evidence are tried (the caller's ``skip``). Planes are
 ``normal . x + offset = 0`` with the normal on the observed side, world metres, z up; poses
@@ -326,6 +327,19 @@ def textured_walls_vote(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np
     return height if summed[k] >= config.ceiling_min_gain * summed[k0] else None
 
 
+def _best_supported_clear_wall(curves: list[tuple[np.ndarray, np.ndarray]], n_points: list[int],
+                               config: EdgeRefineConfig) -> tuple[int, np.ndarray] | None:
+    """(index of its clear step, its own curve) of the wall with the most points among those whose own
+    top-edge curve has a clear step (``_clear_peak``), or None."""
+    best = None
+    for (total, count), n in zip(curves, n_points):
+        own = total / np.maximum(count, 1)
+        k = _clear_peak(own, count > 0, -1, config)
+        if k is not None and (best is None or n > best[0]):
+            best = (n, k, own)
+    return None if best is None else (best[1], best[2])
+
+
 def best_supported_wall_height(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np.ndarray]],
                                n_points: list[int], k0: int, config: EdgeRefineConfig) -> float | None:
     """The ceiling's height from the top edge of the best-supported wall, or None.
@@ -338,15 +352,10 @@ def best_supported_wall_height(heights_m: np.ndarray, curves: list[tuple[np.ndar
     whose own curve has a clear step (the tests of the sum, ``_clear_peak``), the one with the most
     points gives the height, when its own curve there is at least ceiling_min_gain times that at the
     current height (index k0)."""
-    best = None
-    for (total, count), n in zip(curves, n_points):
-        own = total / np.maximum(count, 1)
-        k = _clear_peak(own, count > 0, -1, config)
-        if k is not None and (best is None or n > best[0]):
-            best = (n, k, own)
+    best = _best_supported_clear_wall(curves, n_points, config)
     if best is None:
         return None
-    _, k, own = best
+    k, own = best
     return float(heights_m[k]) if own[k] >= config.ceiling_min_gain * own[k0] else None
 
 
@@ -356,28 +365,40 @@ def refine_ceiling_height(walls: list[FragmentPlane], ceiling_z_m: float, views:
     edges of ``walls`` show the strongest colour step (sum over RGB of the median step across each
     wall's line, averaged over the walls and keyframes that see it), or None when that step is not clear
     (see EdgeRefineConfig) or nothing sees the lines. ``textured``: per wall, True when its offset
-    rests on its own texture; when the sum shows no clear step, those walls vote
-    (``textured_walls_vote``), and when they give nothing, the best-supported wall with a clear step
-    decides (``best_supported_wall_height``)."""
+    rests on its own texture. When the sum shows no clear step: the height stays when the best-supported
+    wall with a clear step of its own finds the current height about as good (its curve there over
+    1 / ceiling_min_gain of its peak); else those textured walls vote (``textured_walls_vote``), and
+    when they give nothing, that best-supported wall decides (``best_supported_wall_height``)."""
     if config.ceiling_search_m <= 0 or not walls:
         return None
     heights = ceiling_z_m + np.arange(-config.ceiling_search_m, config.ceiling_search_m + 1e-9, config.step_m)
     curves = _top_edge_curves(walls, heights, views, config)
+    k0 = int(np.argmin(np.abs(heights - ceiling_z_m)))
+    return ceiling_height_from_curves(heights, curves, [len(w.points) for w in walls], textured, k0, config)
+
+
+def ceiling_height_from_curves(heights_m: np.ndarray, curves: list[tuple[np.ndarray, np.ndarray]],
+                               n_points: list[int], textured: list[bool] | None, k0: int,
+                               config: EdgeRefineConfig) -> float | None:
+    """The decision of ``refine_ceiling_height`` from the walls' top-edge curves ((total, count) per
+    wall over ``heights_m``), their support points and textured flags; k0: the current height's index."""
     total = sum(t for t, _ in curves)
     count = sum(c for _, c in curves)
-    if not count.any():
+    if not np.any(count):
         return None
-    k0 = int(np.argmin(np.abs(heights - ceiling_z_m)))
     k = _clear_peak(total / np.maximum(count, 1), count > 0, k0, config)
     if k is not None:
-        return float(heights[k])
+        return float(heights_m[k])
+    best = _best_supported_clear_wall(curves, n_points, config)
+    if best is not None and best[1][best[0]] < config.ceiling_min_gain * best[1][k0]:
+        return None  # the best-supported wall with a clear step finds the current height about as good
     height = None
     if textured is not None and any(textured):
         chosen = [i for i, t in enumerate(textured) if t]
-        height = textured_walls_vote(heights, [curves[i] for i in chosen], [len(walls[i].points) for i in chosen],
+        height = textured_walls_vote(heights_m, [curves[i] for i in chosen], [n_points[i] for i in chosen],
                                      k0, config)
     if height is None:
-        height = best_supported_wall_height(heights, curves, [len(w.points) for w in walls], k0, config)
+        height = best_supported_wall_height(heights_m, curves, n_points, k0, config)
     return height
 
 
