@@ -92,6 +92,21 @@ def test_furniture_tops_near_eye_height_are_not_searched():
         is not None
 
 
+def test_an_edge_at_door_height_over_the_floor_is_not_searched():
+    """Cameras at 1.5 m and an edge all along the walls at 2.20 m (the walls' colour changes there,
+    like the tops of a row of wardrobes): within the range above the cameras, but under the 2.25 m a
+    room is high at least. With the layout's floor the search starts above it and finds no ceiling;
+    without a floor it takes the edge."""
+    images, Ks, poses, points = _scene(2.20, (235, 235, 235))
+    assert ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig(), floor_z_m=0.0)[0] is None
+    height, _ = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig())
+    assert height is not None and abs(height - 2.20) < 0.02, height
+    # a real ceiling above the bound is still found with the floor known
+    images, Ks, poses, points = _scene(2.70, (235, 235, 235))
+    height, _ = ceiling_from_wall_tops(WALLS, images, Ks, poses, points, CeilingEdgeConfig(), floor_z_m=0.0)
+    assert height is not None and abs(height - 2.70) < 0.02, height
+
+
 def test_walls_that_agree_give_the_ceiling_the_average_misses():
     """A furniture front 3 m away that the layout took for a wall (its "top edge" at 2.40 m projects onto
     the far wall's real top edge) is counted in every keyframe and pulls the average over all walls at

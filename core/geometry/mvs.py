@@ -878,7 +878,9 @@ def _ceiling_from_edges(room, colors, sparse, fills, refs, Ks_w, poses, rays_np,
         depth = apply_fills(sparse[r], fills[r]).reshape(-1)
         valid = depth > 0
         points[r] = (poses[r][:3, :3] @ (rays_np[r][:, valid] * depth[valid])).T + poses[r][:3, 3]
-    height, _ = ceiling_from_wall_tops(walls, images, Ks, {r: poses[r] for r in refs}, points, cfg)
+    floors = [-d_w for n_w, d_w in room if n_w[2] > 0.9]  # z = -offset for the normal (0, 0, 1)
+    height, _ = ceiling_from_wall_tops(walls, images, Ks, {r: poses[r] for r in refs}, points, cfg,
+                                       floor_z_m=min(floors) if floors else None)
     return [] if height is None else [(np.array([0.0, 0.0, -1.0]), float(height))]
 
 

@@ -11,8 +11,9 @@ between the pixels just above and just below it, so that what spans less than ha
 or a picture's top, does not count); the curves of all the walls and keyframes are averaged. The
 ceiling is the highest height with a clear step (a local maximum of the curve, of a minimum contrast
 and well above the curve's typical level): the tops of windows that span much of a wall are clear
-steps too, but lower. The search starts well above the cameras, held at eye height, so that the tops
-of doors and of furniture seen against a wall (a bookshelf, 1.8-2.1 m) do not pass for the ceiling.
+steps too, but lower. The search starts well above the cameras, held at eye height, and 2.25 m above the layout's floor
+where it has one, so that the tops of doors, windows and furniture seen against a wall (a bookshelf,
+1.8-2.2 m) do not pass for the ceiling.
 When the average has no clear step (a furniture front the layout took for a wall, seen in many
 keyframes, dilutes it), walls whose own curves step clearly at one height, two of them at least, give
 the ceiling.
@@ -41,6 +42,9 @@ class CeilingEdgeConfig:
     #: and of tall furniture stay below the range)
     min_above_camera_m: float = 0.7
     max_above_camera_m: float = 2.5
+    #: and, where the layout has a floor, from at least this far above it: door and window tops reach
+    #: 2.2 m (seen from a camera held low they lie 0.7 m above it), rooms are 2.3 m high and more
+    min_above_floor_m: float = 2.25
     step_m: float = 0.01
     #: points along each wall's line every line_step_m; a wall counts in a keyframe with at least
     #: min_wall_px of its depths there and min_samples of its line's points inside the image
@@ -111,18 +115,25 @@ def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_
 
 def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict[int, np.ndarray],
                            Ks: dict[int, np.ndarray], poses: dict[int, np.ndarray],
-                           points_w: dict[int, np.ndarray], cfg: CeilingEdgeConfig) -> tuple[float | None, dict]:
+                           points_w: dict[int, np.ndarray], cfg: CeilingEdgeConfig,
+                           floor_z_m: float | None = None) -> tuple[float | None, dict]:
     """The ceiling's height (world z, metres) from the walls' top edges, or None when unclear.
 
     walls_w: the layout's walls (world normal, offset); images: per keyframe its RGB image (uint8) and
     Ks its intrinsics for that image; points_w: per keyframe the world points of its depths (N, 3), which
-    give each wall's extent along itself. Returns (height or None, stats: the walls' lines measured, the
-    peak's contrast and its ratio to the curve's median)."""
+    give each wall's extent along itself; floor_z_m: the layout's floor height (world z), when it has
+    one. Returns (height or None, stats: the walls' lines measured, the peak's contrast and its ratio
+    to the curve's median)."""
     stats = {"ceiling_walls": 0, "ceiling_contrast": 0.0}
     if not cfg.enabled or not walls_w or not poses:
         return None, stats
     cam_top = max(float(p[2, 3]) for p in poses.values())
-    heights = np.arange(cam_top + cfg.min_above_camera_m, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
+    lowest = cam_top + cfg.min_above_camera_m
+    if floor_z_m is not None:
+        lowest = max(lowest, float(floor_z_m) + cfg.min_above_floor_m)
+    heights = np.arange(lowest, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
+    if len(heights) < 3:
+        return None, stats
     wall_total = np.zeros((len(walls_w), len(heights)))
     wall_count = np.zeros((len(walls_w), len(heights)))
     for r, pose in poses.items():
