@@ -128,10 +128,9 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
     if not cfg.enabled or not walls_w or not poses:
         return None, stats
     cam_top = max(float(p[2, 3]) for p in poses.values())
-    lowest = cam_top + cfg.min_above_camera_m
-    if floor_z_m is not None:
-        lowest = max(lowest, float(floor_z_m) + cfg.min_above_floor_m)
-    heights = np.arange(lowest, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
+    heights = np.arange(cam_top + cfg.min_above_camera_m, cam_top + cfg.max_above_camera_m + 1e-9, cfg.step_m)
+    if floor_z_m is not None:  # the floor's bound drops the lowest candidates (the grid stays where it was)
+        heights = heights[heights >= float(floor_z_m) + cfg.min_above_floor_m]
     if len(heights) < 3:
         return None, stats
     wall_total = np.zeros((len(walls_w), len(heights)))
