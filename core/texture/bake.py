@@ -261,9 +261,10 @@ def _observe(view: _ViewContext, image: np.ndarray, pts: np.ndarray, plane: int,
 
 
 def _texel_to_camera(p: _PlaneTexels, view: _ViewContext, r0: int, c0: int) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, P0): camera coords (3,) of the texel (r0 + i, c0 + j)'s centre are Q @ [j, i, 1]
-    (Q (3, 3)); its world point is P0 + j * Q_world[:, 0] + i * Q_world[:, 1] (texels lie on the
-    plane, so the projection of the texel grid into a view is a homography)."""
+    """(Q, Pw), both (3, 3): the camera coords of the centre of texel (r0 + i, c0 + j) are
+    Q @ [j, i, 1], its world point (metres) is Pw @ [j, i, 1] (columns: the world step per texel
+    column, per texel row, and texel (r0, c0)'s centre). Texels lie on the plane, so the projection
+    of the texel grid into a view is a homography."""
     lay, fr = p.layout, p.frame
     t = lay.texel_m
     along_cols = t * fr.u_axis                       # world metres per texel column
