@@ -165,3 +165,22 @@ def test_layout_fills_the_ceiling_strip_after_the_walls():
     ceiling_px = filled[(ceiling,)][1]
     assert len(ceiling_px) > 500
     assert np.mean(which[ceiling_px] == 1) > 0.95                    # and those pixels are the ceiling's
+
+
+def test_nan_median_is_numpys_nanmedian():
+    """The sort-based median over valid values gives np.nanmedian's numbers, all-NaN slices NaN."""
+    import warnings
+
+    from planarrecon_blender.core.geometry.mvs_ceiling import nan_median
+
+    rng = np.random.default_rng(0)
+    for shape, axis, dtype in [((9, 31, 40, 3), 2, np.float32), ((50, 7), 1, np.float64), ((6, 5), 0, np.float32)]:
+        a = (rng.normal(size=shape) * 50).astype(dtype)
+        a[rng.random(shape) < 0.4] = np.nan
+        a[0] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expected = np.nanmedian(a, axis=axis)
+        got = nan_median(a, axis)
+        assert got.dtype == expected.dtype and got.shape == expected.shape
+        assert np.array_equal(got, expected, equal_nan=True)

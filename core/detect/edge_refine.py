@@ -45,13 +45,12 @@ coordinates (j + 0.5, i + 0.5).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..config import EdgeRefineConfig
-from ..geometry.mvs_ceiling import wall_line_contrast
+from ..geometry.mvs_ceiling import nan_median, wall_line_contrast
 from .photo_refine import GrayViews, _project, _sample, prepare_views
 from .planes import FragmentPlane
 
@@ -144,10 +143,8 @@ def _edge_curve(views: list[GrayViews], normal: np.ndarray, offset: float, point
     counted = ok.sum(-1) >= config.min_samples                                                             # (V, J)
     if not counted.any():
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)                # all-NaN rows of views that miss the line
-        step = np.abs(np.nanmedian(edge, axis=2)).sum(-1)                                                 # (V, J)
-        wall_step = np.abs(np.nanmedian(same, axis=2)).sum(-1)
+    step = np.abs(nan_median(edge, axis=2)).sum(-1)          # (V, J); NaN rows: views that miss the line
+    wall_step = np.abs(nan_median(same, axis=2)).sum(-1)
     n_views = np.maximum(counted.sum(0), 1)                  # an offset no view sees has contrast 0
     contrast = np.where(counted, step, 0.0).sum(0) / n_views
     same_share = (counted & (wall_step <= config.max_wall_colour_diff)).sum(0) / n_views
@@ -155,9 +152,7 @@ def _edge_curve(views: list[GrayViews], normal: np.ndarray, offset: float, point
     uv = uv0.reshape(len(uv0), j, n_t, 2)
     move = np.abs((np.diff(uv, axis=1) * side.reshape(len(uv0), j, n_t, 2)[:, :-1]).sum(-1)) / np.diff(shifts_m)[None, :, None]
     move = np.concatenate([move, move[:, -1:]], 1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        px_per_m = np.nanmedian(np.where(ok, move, np.nan), axis=2)                                        # (V, J)
+    px_per_m = nan_median(np.where(ok, move, np.nan), axis=2)                                              # (V, J)
     px_per_m = np.where(counted, np.nan_to_num(px_per_m), 0.0).sum(0) / n_views
     return contrast, same_share, px_per_m
 

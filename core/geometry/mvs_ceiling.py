@@ -23,7 +23,6 @@ Units: metres, world z up; poses camera-to-world with OpenCV camera axes; pixel 
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +62,18 @@ class CeilingEdgeConfig:
     #: of them, give the ceiling
     agree_m: float = 0.03
     min_agreeing: int = 2
+
+
+def nan_median(values: np.ndarray, axis: int) -> np.ndarray:
+    """np.nanmedian(values, axis) for float arrays (the same numbers; NaN where a slice is all NaN),
+    by one sort: NaNs sort last, so the middle of each slice's valid values is found by its count.
+    Several times faster than np.nanmedian on the small arrays of the edge curves."""
+    s = np.sort(values, axis=axis)
+    n = (~np.isnan(values)).sum(axis=axis, keepdims=True)
+    lo = np.take_along_axis(s, np.maximum((n - 1) // 2, 0), axis)
+    hi = np.take_along_axis(s, np.minimum(n // 2, values.shape[axis] - 1), axis)
+    mid = (lo + hi) * values.dtype.type(0.5)
+    return np.squeeze(np.where(n > 0, mid, np.nan), axis).astype(values.dtype, copy=False)
 
 
 def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_w: np.ndarray, offset_w: float,
@@ -107,9 +118,7 @@ def wall_line_contrast(rgb: np.ndarray, K: np.ndarray, pose: np.ndarray, normal_
     ok = ok.reshape(Z, T)
     counted = ok.sum(1) >= min_samples
     step = np.where(ok[..., None], step.reshape(Z, T, 3), np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN rows: heights whose line is outside
-        contrast = np.abs(np.nanmedian(step, axis=1)).sum(1)
+    contrast = np.abs(nan_median(step, axis=1)).sum(1)      # NaN rows: heights whose line is outside
     return np.where(counted, contrast, 0.0), counted
 
 
