@@ -131,6 +131,26 @@ def test_walls_that_agree_give_the_ceiling_the_average_misses():
                                   CeilingEdgeConfig(min_contrast=60.0, min_agreeing=99))[0] is None
 
 
+def test_the_best_seen_wall_outweighs_a_far_wall_placed_too_far():
+    """The layout placed the far wall (truly at y = 4) at y = 5 from a few depths. Its line at 3.00 m
+    projects onto the real ceiling edge at 2.70 m (from the cameras at 1.5 m: 1.5 / 5 = 1.2 / 4), so its
+    own curve steps at 3.00, the highest clear step of the average, where the side walls' lines lie on
+    the ceiling. The side walls, seen by thousands of depths, step at 2.70 and win; without the rule
+    (dominance out of reach) the average's 3.00 stays."""
+    images, Ks, poses, points = _scene(2.70, (235, 235, 235))
+    xs, zs = np.meshgrid(np.linspace(-1.0, 1.0, 10), np.linspace(0.2, 1.0, 5))
+    far = np.stack([xs.ravel(), np.full(xs.size, 5.0), zs.ravel()], 1)    # 50 depths on the misplaced wall
+    for i in points:
+        points[i] = np.concatenate([points[i][np.abs(points[i][:, 1] - 4.0) > 0.05], far])
+    walls = [(np.array([0.0, -1.0, 0.0]), 5.0)] + WALLS[1:]
+
+    height, stats = ceiling_from_wall_tops(walls, images, Ks, poses, points, CeilingEdgeConfig(dominance=1e9))
+    assert height is not None and abs(height - 3.00) < 0.03, (height, stats)
+    height, stats = ceiling_from_wall_tops(walls, images, Ks, poses, points, CeilingEdgeConfig())
+    assert stats["ceiling_dominant_wall"], stats
+    assert height is not None and abs(height - 2.70) < 0.02, (height, stats)
+
+
 def test_layout_fills_the_ceiling_strip_after_the_walls():
     """A far wall and the ceiling strip above it, one hole of one uniform region with no depth but a
     floor line: the wall takes the wall part (its rim: the floor's depths at its foot). The ceiling part's
@@ -184,3 +204,26 @@ def test_nan_median_is_numpys_nanmedian():
         got = nan_median(a, axis)
         assert got.dtype == expected.dtype and got.shape == expected.shape
         assert np.array_equal(got, expected, equal_nan=True)
+
+
+def test_a_wall_that_never_saw_the_average_height_does_not_gainsay_it():
+    """The rule of the best-seen wall on curves: a near wall (10 000 depths) steps at height index 10
+    (a band, or a wardrobe's top) and a far one (300 depths) at 40. When the near wall's line at 40 was
+    in view (counted) and flat, it wins; when its line was never in view that high, the far wall's 40
+    stays."""
+    from planarrecon_blender.core.geometry.mvs_ceiling import _dominant_wall_peak
+
+    cfg = CeilingEdgeConfig()
+    Z = 60
+    near, far = np.full(Z, 2.0), np.full(Z, 2.0)
+    near[10], far[40] = 80.0, 60.0
+    count_far = np.ones(Z)
+    depths = np.array([10000.0, 300.0])
+    seen_high = np.ones(Z)
+    assert _dominant_wall_peak(40, np.stack([near, far]), np.stack([seen_high, count_far]), depths, cfg) == 10
+    seen_low = np.where(np.arange(Z) <= 20, 1.0, 0.0)
+    assert _dominant_wall_peak(40, np.stack([near * seen_low, far]), np.stack([seen_low, count_far]), depths,
+                               cfg) is None
+    # the far wall's depths within a quarter of the near wall's: no dominance
+    assert _dominant_wall_peak(40, np.stack([near, far]), np.stack([seen_high, count_far]),
+                               np.array([1000.0, 300.0]), cfg) is None

@@ -62,6 +62,10 @@ class CeilingEdgeConfig:
     #: of them, give the ceiling
     agree_m: float = 0.03
     min_agreeing: int = 2
+    #: when the average's peak and the best-seen wall with a clear step of its own disagree: that wall
+    #: wins when it has at least dominance times the depths of the walls whose own steps agree with the
+    #: average's (a far wall placed too far sees the true edge higher, and its few lines can outweigh)
+    dominance: float = 4.0
 
 
 def nan_median(values: np.ndarray, axis: int) -> np.ndarray:
@@ -144,6 +148,7 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
         return None, stats
     wall_total = np.zeros((len(walls_w), len(heights)))
     wall_count = np.zeros((len(walls_w), len(heights)))
+    wall_depths = np.zeros(len(walls_w))  # per wall, its depths over the keyframes that measured it
     for r, pose in poses.items():
         pts = points_w.get(r)
         if pts is None or len(pts) == 0:
@@ -159,6 +164,7 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
                 continue
             wall_total[i] += res[0]
             wall_count[i] += res[1]
+            wall_depths[i] += on.sum()
             stats["ceiling_walls"] += 1
     total, count = wall_total.sum(0), wall_count.sum(0)
     if not count.any():
@@ -169,7 +175,9 @@ def ceiling_from_wall_tops(walls_w: list[tuple[np.ndarray, float]], images: dict
         height = _agreeing_walls_height(heights, wall_total, wall_count, cfg)
         stats["ceiling_agreeing_walls"] = height is not None
         return height, stats
-    return float(heights[k]), stats
+    best = _dominant_wall_peak(k, wall_total, wall_count, wall_depths, cfg)
+    stats["ceiling_dominant_wall"] = best is not None
+    return float(heights[k if best is None else best]), stats
 
 
 def _highest_clear_peak(total: np.ndarray, count: np.ndarray, cfg: CeilingEdgeConfig
@@ -189,6 +197,43 @@ def _highest_clear_peak(total: np.ndarray, count: np.ndarray, cfg: CeilingEdgeCo
     return found, float(contrast[k]), float(contrast[k] / max(typical, 1.0))
 
 
+def _wall_peaks(wall_total: np.ndarray, wall_count: np.ndarray, cfg: CeilingEdgeConfig) -> dict[int, int]:
+    """Per wall with a clear step of its own (its curve over the keyframes that see it), the index of
+    its highest clear peak."""
+    peaks = {}
+    for i, (total, count) in enumerate(zip(wall_total, wall_count)):
+        k = _highest_clear_peak(total, count, cfg)[0] if count.any() else None
+        if k is not None:
+            peaks[i] = k
+    return peaks
+
+
+def _dominant_wall_peak(k: int, wall_total: np.ndarray, wall_count: np.ndarray, wall_depths: np.ndarray,
+                        cfg: CeilingEdgeConfig) -> int | None:
+    """The index of the height the best-seen wall with a clear step of its own gives, when it disagrees
+    with the average's peak ``k`` (by more than cfg.agree_m) and has cfg.dominance times the depths of
+    the walls whose own steps agree with ``k``, and its line at ``k`` was inside a keyframe; else None.
+
+    A wall placed off its true offset sees the true ceiling edge at a wrong height (higher when placed
+    too far), and a far wall seen in many keyframes by a few depths each adds as many lines to the
+    average as a near wall seen by thousands. The best-seen wall is the best-placed one, and when its
+    line at the average's height was in view and showed no step there, the ceiling is not there. A wall
+    seen only from close by, whose line that high was never in view, may step clearly at a band or the
+    top of a wardrobe: it does not decide. A furniture front taken for a wall has no clear step of its
+    own at the ceiling's heights, so it does not count."""
+    peaks = _wall_peaks(wall_total, wall_count, cfg)
+    if not peaks:
+        return None
+    window = max(int(round(cfg.agree_m / cfg.step_m)), 0)
+    best = max(peaks, key=lambda i: wall_depths[i])
+    if abs(peaks[best] - k) <= window:
+        return None
+    if wall_count[best, k] <= 0:
+        return None  # that wall never saw its line at the average's height: it cannot gainsay it
+    agreeing = sum(wall_depths[i] for i, kp in peaks.items() if abs(kp - k) <= window)
+    return peaks[best] if wall_depths[best] >= cfg.dominance * agreeing else None
+
+
 def _agreeing_walls_height(heights_m: np.ndarray, wall_total: np.ndarray, wall_count: np.ndarray,
                            cfg: CeilingEdgeConfig) -> float | None:
     """The ceiling's height where at least cfg.min_agreeing walls' own curves (wall_total / wall_count,
@@ -199,11 +244,7 @@ def _agreeing_walls_height(heights_m: np.ndarray, wall_total: np.ndarray, wall_c
     the layout took for a far wall projects its "top edge" onto the room's true edges at a wrong height
     in each keyframe, and keyframes that see it many times outweigh the real walls. Two walls whose top
     edges agree on a height on their own are hard to fool that way."""
-    peaks = {}  # wall index -> index of its highest clear peak
-    for i, (total, count) in enumerate(zip(wall_total, wall_count)):
-        k = _highest_clear_peak(total, count, cfg)[0] if count.any() else None
-        if k is not None:
-            peaks[i] = k
+    peaks = _wall_peaks(wall_total, wall_count, cfg)  # wall index -> index of its highest clear peak
     window = max(int(round(cfg.agree_m / cfg.step_m)), 0)
     for k in sorted(set(peaks.values()), reverse=True):
         agreeing = [i for i, kp in peaks.items() if abs(kp - k) <= window]
