@@ -263,7 +263,9 @@ class MeshConfig:
     #: most vertices of a plane's outer boundary (the tolerance grows until it fits)
     max_polygon_vertices: int = 16
     #: outline edges this close to a neighbouring plane's intersection line are moved onto it, metres
-    snap_distance_m: float = 0.10
+    #: (at most a quarter of the polygon's smaller extent): a wall's support often stops 10-25 cm short
+    #: of a corner, where stereo holes or furniture leave the last strip unseen
+    snap_distance_m: float = 0.25
     #: only planes at least this far from parallel are snapped to each other, degrees
     snap_min_angle_deg: float = 30.0
     #: margin around each plane's texture, texels

@@ -532,3 +532,28 @@ def test_snapping_clips_beyond_the_line_within_the_vertex_cap():
     capped = snap_outer_ring(floor, [floor, wall], 0.10, 30.0, max_vertices=len(ring))
     assert len(capped) == len(ring) and capped[:, 0].max() == pytest.approx(4.05, abs=1e-9)
     assert np.sum(np.isclose(capped[:, 0], 4.0)) >= 4                          # the edges along the wall snapped
+
+
+def test_a_wall_ending_short_of_a_corner_meets_the_notched_wall_there():
+    """Wall A (y = 3, facing -y) ends 20 cm short of the corner with wall B (x = 4, facing -x). B's
+    outline reaches the corner line only up to 1.2 m of its 2.5 m (a notch 0.4 m deep above, unseen):
+    A's end edge still snaps onto the corner line, with the default snap distance; with the old 10 cm
+    it stays where it was."""
+    from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
+
+    a_basis = plane_basis(np.array([0.0, -1.0, 0.0]), 3.0)
+    b_basis = plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
+
+    def ring_of(basis, corners):
+        r = basis.to_2d(np.array(corners, float))
+        return r if signed_area(r) > 0 else r[::-1]
+
+    a = PlanePolygon(1, a_basis, ring_of(a_basis, [[0, 3, 0], [3.8, 3, 0], [3.8, 3, 2.5], [0, 3, 2.5]]))
+    b = PlanePolygon(2, b_basis, ring_of(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 1.2], [4, 2.6, 1.2], [4, 2.6, 2.5],
+                                                   [4, 0, 2.5]]))
+    snap_m = MeshConfig().snap_distance_m
+    snapped = a_basis.to_3d(snap_outer_ring(a, [a, b], snap_m, 30.0, max_vertices=16))
+    assert snapped[:, 0].max() == pytest.approx(4.0, abs=1e-9), snapped
+    assert np.sum(np.isclose(snapped[:, 0], 4.0)) == 2 and np.allclose(snapped[:, 1], 3.0)
+    kept = a_basis.to_3d(snap_outer_ring(a, [a, b], 0.10, 30.0, max_vertices=16))
+    assert kept[:, 0].max() == pytest.approx(3.8, abs=1e-9)

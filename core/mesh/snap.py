@@ -23,6 +23,10 @@ from .polygon import (clean_ring, clip_ring_halfplane, distance_to_polygon, line
 _EDGE_ANGLE_DEG = 20.0
 #: how many points along an edge test whether the neighbour reaches it
 _EDGE_SAMPLES = 7
+#: ... and at least this fraction of them must lie within the snap distance of the neighbour's outline
+#: (a wall beside a corner whose neighbour has a notch there, unseen behind furniture or in a stereo
+#: hole, still meets it)
+_MIN_REACH_FRACTION = 0.4
 #: the snap distance never exceeds this fraction of the polygon's smaller extent
 _MAX_SNAP_FRACTION = 0.25
 
@@ -55,13 +59,14 @@ def _min_extent(ring: np.ndarray) -> float:
 
 def _edge_reaches(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1: np.ndarray,
                   normal: np.ndarray, offset: float, snap_m: float) -> bool:
-    """Does ``other``'s polygon come within snap_m of the stretch of the line beside edge p0-p1?"""
+    """Does ``other``'s polygon come within snap_m of the stretch of the line beside edge p0-p1 (for
+    _MIN_REACH_FRACTION of it)?"""
     t = np.linspace(0.0, 1.0, _EDGE_SAMPLES)[:, None]
     pts = p0 + t * (p1 - p0)
     on_line = pts - (pts @ normal + offset)[:, None] * normal
     in_other = other.basis.to_2d(target.basis.to_3d(on_line))
     d = distance_to_polygon(in_other, other.outer, other.holes)
-    return bool((d <= snap_m).mean() >= 0.6)
+    return bool((d <= snap_m).mean() >= _MIN_REACH_FRACTION)
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
