@@ -79,7 +79,8 @@ def summarise_metrics(result: dict[str, Any]) -> dict[str, Any]:
     return {"F": g["fscore"], "P": g["precision"], "R": g["recall"], "Acc_cm": _cm(g["acc_m"]),
             "Comp_cm": _cm(g["comp_m"]), "VOI": s["voi_bits"], "RI": s["ri"], "SC": s["sc"],
             "plane_chamfer_cm": _cm(p.get("planar_chamfer_m")),
-            "large_one_polygon": large.get("ok_fraction"), "large_planes": large.get("n_large")}
+            "large_one_polygon": large.get("ok_fraction"), "large_planes": large.get("n_large"),
+            "corner_gaps": (result.get("corner_gaps") or {}).get("gaps")}
 
 
 def _cm(x):
@@ -149,7 +150,7 @@ def median_table(rows: list[Row]) -> str:
     """Markdown table: per method, the median over scenes of every column."""
     methods = list(dict.fromkeys(r.method for r in rows))
     cols = ["F", "P", "R", "Acc_cm", "Comp_cm", "VOI", "RI", "SC", "plane_chamfer_cm", "large_one_polygon",
-            "tex_PSNR_dB", "tex_PSNR_exp_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
+            "corner_gaps", "tex_PSNR_dB", "tex_PSNR_exp_dB", "tex_SSIM", "tris_per_plane", "texturing_s"]
     stage_cols = list(dict.fromkeys(k for r in rows for k in r.ms_per_keyframe))
     head = ["method", "scenes"] + cols + [f"ms/kf {s}" for s in stage_cols] + ["peak MB", "planes"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -164,7 +165,7 @@ def median_table(rows: list[Row]) -> str:
             return statistics.median(values) if values else None
 
         cells = [m, str(len(mine))]
-        cells += [_f(med([r.metrics.get(c) for r in mine])) for c in cols]
+        cells += [_f(med([r.metrics.get(c) for r in mine]), 1 if c == "corner_gaps" else 3) for c in cols]
         cells += [_f(med([r.ms_per_keyframe.get(s) for r in mine]), 1) for s in stage_cols]
         cells += [_f(med([r.peak_mb for r in mine]), 0), _f(med([r.n_planes for r in mine]), 0)]
         lines.append("| " + " | ".join(cells) + " |")

@@ -122,6 +122,10 @@ def format_table(result: dict) -> str:
         counts = ", ".join(f"{k} {v}" for k, v in lp["status_counts"].items() if v and k != "ok")
         lines.append(f"large planes (> {lp['min_area_m2']:g} m2): {lp['n_ok']} of {lp['n_large']} are one polygon "
                      f"of <= {lp['max_vertices']} vertices" + (f" (not: {counts})" if counts else ""))
+    cg = result.get("corner_gaps")
+    if cg and cg["pairs"]:
+        lines.append(f"corners: {cg['gaps']} of {cg['pairs']} pairs of meeting planes leave a gap over "
+                     f"{100 * cg['settings']['gap_m']:g} cm ({cg['gap_area_m2']:.2f} m2 of gap)")
     return "\n".join(lines)
 
 

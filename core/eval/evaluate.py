@@ -27,6 +27,7 @@ from .metrics import (
     plane_areas,
     sample_surface,
 )
+from .corners import corner_gaps
 from .polygons import large_plane_report, polygon_stats
 from .visibility import find_visibility_frames, frame_indices, observed_mask
 
@@ -156,6 +157,7 @@ def evaluate_paths(
     )
     result["large_planes"] = _large_planes(pred, pred_points, pred_labels, gt_points, gt_labels, areas, observed,
                                            threshold_m)
+    result["corner_gaps"] = corner_gaps(pred.vertices, pred.faces, pred.face_labels)
     result["settings"] = evaluation_settings(density_per_m2, voxel_m, threshold_m, top_k, max_dist_m, seed)
     result["pred_path"] = None if pred.path is None else str(pred.path)
     result["gt_path"] = str(gt.path)
