@@ -266,6 +266,9 @@ class MeshConfig:
     #: (at most a quarter of the polygon's smaller extent): a wall's support often stops 10-25 cm short
     #: of a corner, where stereo holes or furniture leave the last strip unseen
     snap_distance_m: float = 0.25
+    #: ... and edges that run beyond the line (through the neighbour) within this, metres: moving them
+    #: back removes seen support (a wall running on into a recess behind its neighbour's plane)
+    snap_through_m: float = 0.10
     #: only planes at least this far from parallel are snapped to each other, degrees
     snap_min_angle_deg: float = 30.0
     #: margin around each plane's texture, texels

@@ -557,3 +557,24 @@ def test_a_wall_ending_short_of_a_corner_meets_the_notched_wall_there():
     assert np.sum(np.isclose(snapped[:, 0], 4.0)) == 2 and np.allclose(snapped[:, 1], 3.0)
     kept = a_basis.to_3d(snap_outer_ring(a, [a, b], 0.10, 30.0, max_vertices=16))
     assert kept[:, 0].max() == pytest.approx(3.8, abs=1e-9)
+
+
+def test_a_wall_running_on_past_its_neighbour_keeps_what_was_seen():
+    """Wall A (y = 3) runs 20 cm past wall B's plane (x = 4) into a recess behind it: its end edge lies
+    beyond the corner line by more than the 10 cm that an outline may be moved back (it would remove
+    seen support), so it stays; 8 cm beyond, it is moved back onto the line."""
+    from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
+
+    a_basis = plane_basis(np.array([0.0, -1.0, 0.0]), 3.0)
+    b_basis = plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
+
+    def ring_of(basis, corners):
+        r = basis.to_2d(np.array(corners, float))
+        return r if signed_area(r) > 0 else r[::-1]
+
+    b = PlanePolygon(2, b_basis, ring_of(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 2.5], [4, 0, 2.5]]))
+    config = MeshConfig()
+    for end_x, expect_x in ((4.20, 4.20), (4.08, 4.0)):
+        a = PlanePolygon(1, a_basis, ring_of(a_basis, [[0, 3, 0], [end_x, 3, 0], [end_x, 3, 2.5], [0, 3, 2.5]]))
+        out = a_basis.to_3d(snap_outer_ring(a, [a, b], config.snap_distance_m, 30.0, 16, config.snap_through_m))
+        assert out[:, 0].max() == pytest.approx(expect_x, abs=1e-9), (end_x, out)

@@ -351,7 +351,8 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
             outer, holes = lowpoly_polygon(part, config, prior)
             polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
     if config.snap_distance_m > 0:
-        polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg, config.max_polygon_vertices)
+        polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg, config.max_polygon_vertices,
+                              config.snap_through_m)
     parts_of: dict[int, list[PlanePolygon]] = {}
     for poly in polys:
         parts_of.setdefault(poly.plane_id, []).append(poly)

@@ -70,15 +70,22 @@ def _edge_reaches(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1:
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
-                    min_angle_deg: float = 30.0, max_vertices: int | None = None) -> np.ndarray:
-    """The target's outer ring with its edges snapped to the neighbours' intersection lines. The
-    clipping of what lies beyond a snapped line never takes the ring over ``max_vertices`` (nor
-    over its own count, when that is more)."""
+                    min_angle_deg: float = 30.0, max_vertices: int | None = None,
+                    through_distance_m: float | None = None) -> np.ndarray:
+    """The target's outer ring with its edges snapped to the neighbours' intersection lines: edges
+    short of a line (on the ring's side of it) within ``snap_distance_m``, edges beyond it (the
+    outline runs through the neighbour) within ``through_distance_m`` (default: the same). Moving an
+    edge back removes support the cameras saw (a wall that runs on into a recess behind its
+    neighbour's plane), so that distance is the smaller one. The clipping of what lies beyond a
+    snapped line never takes the ring over ``max_vertices`` (nor over its own count, when that is
+    more)."""
     ring = np.asarray(target.outer, float)
     n = len(ring)
     snap = min(snap_distance_m, _MAX_SNAP_FRACTION * _min_extent(ring))
+    through = snap if through_distance_m is None else min(through_distance_m, snap)
     if n < 3 or snap <= 0:
         return ring
+    centre = ring.mean(axis=0)
     cos_min = np.cos(np.radians(min_angle_deg))
     sin_edge = np.sin(np.radians(_EDGE_ANGLE_DEG))
     nxt = np.roll(ring, -1, axis=0)
@@ -93,7 +100,8 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
             continue
         normal, offset = line
         s = ring @ normal + offset
-        near = np.abs(s) <= snap
+        inside = 1.0 if centre @ normal + offset >= 0 else -1.0   # the ring's side of the line
+        near = (s * inside >= -through) & (s * inside <= snap)
         if not near.any():
             continue
         for k in np.flatnonzero(near & np.roll(near, -1)):
@@ -140,7 +148,7 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         clipped = clip_ring_halfplane(out, normal * centroid_side, offset * centroid_side)
         cap = max(n, max_vertices) if max_vertices is not None else len(clipped)
         if 3 <= len(clean_ring(clipped, min_edge_m=1e-4, collinear_sin=1e-4)) <= cap and \
-                abs(signed_area(out)) - abs(signed_area(clipped)) <= snap * length:
+                abs(signed_area(out)) - abs(signed_area(clipped)) <= through * length:
             out = clipped
     out = clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4)
     area0 = abs(signed_area(ring))
@@ -151,13 +159,14 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
 
 
 def snap_polygons(polygons: list[PlanePolygon], snap_distance_m: float,
-                  min_angle_deg: float = 30.0, max_vertices: int | None = None) -> list[PlanePolygon]:
+                  min_angle_deg: float = 30.0, max_vertices: int | None = None,
+                  through_distance_m: float | None = None) -> list[PlanePolygon]:
     """Snap every polygon's outer ring against all others (tested against the unsnapped outlines,
-    so the result does not depend on the order; ``max_vertices``: see ``snap_outer_ring``). Holes
-    that no longer fit are dropped."""
+    so the result does not depend on the order; ``max_vertices``, ``through_distance_m``: see
+    ``snap_outer_ring``). Holes that no longer fit are dropped."""
     result = []
     for target in polygons:
-        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg, max_vertices)
+        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg, max_vertices, through_distance_m)
         holes = [h for h in target.holes if polygon_is_valid(outer, [h])]
         result.append(PlanePolygon(target.plane_id, target.basis, outer, holes))
     return result
