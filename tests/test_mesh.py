@@ -534,6 +534,17 @@ def test_snapping_clips_beyond_the_line_within_the_vertex_cap():
     assert np.sum(np.isclose(capped[:, 0], 4.0)) >= 4                          # the edges along the wall snapped
 
 
+def _corner_bases():
+    """The planes of two walls meeting at a corner: A at y = 3 (facing -y), B at x = 4 (facing -x)."""
+    return plane_basis(np.array([0.0, -1.0, 0.0]), 3.0), plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
+
+
+def _ccw_ring(basis, corners) -> np.ndarray:
+    """World corners (K, 3) on the plane of ``basis`` as its counter-clockwise 2-D ring."""
+    r = basis.to_2d(np.array(corners, float))
+    return r if signed_area(r) > 0 else r[::-1]
+
+
 def test_a_wall_ending_short_of_a_corner_meets_the_notched_wall_there():
     """Wall A (y = 3, facing -y) ends 20 cm short of the corner with wall B (x = 4, facing -x). B's
     outline reaches the corner line only up to 1.2 m of its 2.5 m (a notch 0.4 m deep above, unseen):
@@ -541,15 +552,9 @@ def test_a_wall_ending_short_of_a_corner_meets_the_notched_wall_there():
     it stays where it was."""
     from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
 
-    a_basis = plane_basis(np.array([0.0, -1.0, 0.0]), 3.0)
-    b_basis = plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
-
-    def ring_of(basis, corners):
-        r = basis.to_2d(np.array(corners, float))
-        return r if signed_area(r) > 0 else r[::-1]
-
-    a = PlanePolygon(1, a_basis, ring_of(a_basis, [[0, 3, 0], [3.8, 3, 0], [3.8, 3, 2.5], [0, 3, 2.5]]))
-    b = PlanePolygon(2, b_basis, ring_of(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 1.2], [4, 2.6, 1.2], [4, 2.6, 2.5],
+    a_basis, b_basis = _corner_bases()
+    a = PlanePolygon(1, a_basis, _ccw_ring(a_basis, [[0, 3, 0], [3.8, 3, 0], [3.8, 3, 2.5], [0, 3, 2.5]]))
+    b = PlanePolygon(2, b_basis, _ccw_ring(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 1.2], [4, 2.6, 1.2], [4, 2.6, 2.5],
                                                    [4, 0, 2.5]]))
     snap_m = MeshConfig().snap_distance_m
     snapped = a_basis.to_3d(snap_outer_ring(a, [a, b], snap_m, 30.0, max_vertices=16))
@@ -565,16 +570,10 @@ def test_a_wall_running_on_past_its_neighbour_keeps_what_was_seen():
     seen support), so it stays; 8 cm beyond, it is moved back onto the line."""
     from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
 
-    a_basis = plane_basis(np.array([0.0, -1.0, 0.0]), 3.0)
-    b_basis = plane_basis(np.array([-1.0, 0.0, 0.0]), 4.0)
-
-    def ring_of(basis, corners):
-        r = basis.to_2d(np.array(corners, float))
-        return r if signed_area(r) > 0 else r[::-1]
-
-    b = PlanePolygon(2, b_basis, ring_of(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 2.5], [4, 0, 2.5]]))
+    a_basis, b_basis = _corner_bases()
+    b = PlanePolygon(2, b_basis, _ccw_ring(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 2.5], [4, 0, 2.5]]))
     config = MeshConfig()
     for end_x, expect_x in ((4.20, 4.20), (4.08, 4.0)):
-        a = PlanePolygon(1, a_basis, ring_of(a_basis, [[0, 3, 0], [end_x, 3, 0], [end_x, 3, 2.5], [0, 3, 2.5]]))
+        a = PlanePolygon(1, a_basis, _ccw_ring(a_basis, [[0, 3, 0], [end_x, 3, 0], [end_x, 3, 2.5], [0, 3, 2.5]]))
         out = a_basis.to_3d(snap_outer_ring(a, [a, b], config.snap_distance_m, 30.0, 16, config.snap_through_m))
         assert out[:, 0].max() == pytest.approx(expect_x, abs=1e-9), (end_x, out)
