@@ -1,10 +1,11 @@
 """Snapping plane outlines to the intersection lines with their neighbours.
 
 For every pair of planes that are far from parallel, the intersection line is expressed in each
-plane's 2-D frame. An outline edge whose two ends lie within the snap distance of that line, that
-runs along it, and whose neighbour's outline reaches the same stretch of the line is moved onto the
-line; the edges next to it are extended or trimmed to meet it, and whatever of the outline is left
-beyond the line is clipped. Walls then meet the floor, the ceiling and each other along shared
+plane's 2-D frame. An outline edge whose two ends lie within the snap distance of that line (a
+shorter one where the edge lies beyond the line, through the neighbour: moving it back removes seen
+support), that runs along it, and whose neighbour's outline reaches the same stretch of the line is
+moved onto the line; the edges next to it are extended or trimmed to meet it, and whatever of the
+outline is left beyond the line is clipped. Walls then meet the floor, the ceiling and each other along shared
 lines, and corners become the exact triple points of three planes.
 """
 
