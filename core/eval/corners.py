@@ -15,15 +15,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from .polygons import boundary_edges, weld_by_position
+
 MIN_AREA_M2 = 0.5
 
 
 def _boundary_samples(vertices: np.ndarray, tri: np.ndarray, sample_m: float) -> np.ndarray:
     """(S, 3) points every ``sample_m`` (or closer) along the boundary edges (used by one triangle)
     of the triangles ``tri`` (F, 3) into ``vertices``."""
-    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    edges, count = np.unique(e, axis=0, return_counts=True)
-    edges = edges[count == 1]
+    edges = boundary_edges(tri)
     if not len(edges):
         return np.zeros((0, 3))
     a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
@@ -69,11 +69,8 @@ def corner_gaps(vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray
     vertices = np.asarray(vertices, np.float64).reshape(-1, 3)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     face_labels = np.asarray(face_labels, np.int64).reshape(-1)
-    # one vertex per position (0.1 mm), so that a mesh duplicating vertices per triangle has shared edges
-    _, first, position_of = np.unique(np.round(vertices / 1e-4).astype(np.int64), axis=0, return_index=True,
-                                      return_inverse=True)
-    faces = position_of.reshape(-1)[faces]
-    vertices = vertices[first]
+    vertices, position_of = weld_by_position(vertices)
+    faces = position_of[faces]
     tri_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
                                              vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
     planes = []

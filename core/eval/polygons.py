@@ -30,14 +30,27 @@ MIN_AREA_M2 = 0.25
 MAX_VERTICES = 16
 
 
+def boundary_edges(tri: np.ndarray) -> np.ndarray:
+    """(E, 2) vertex ids (sorted per edge) of the edges used by one triangle only of ``tri`` (F, 3)."""
+    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    return edges[count == 1]
+
+
+def weld_by_position(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (P, 3), position id of each vertex (V,)): vertices (V, 3) metres identified by their
+    position rounded to 0.1 mm, so that a mesh duplicating vertices per triangle shares its edges."""
+    _, first, position_of = np.unique(np.round(vertices / 1e-4).astype(np.int64), axis=0, return_index=True,
+                                      return_inverse=True)
+    return vertices[first], position_of.reshape(-1)
+
+
 def _outer_loop_vertices(tri: np.ndarray, uniq_positions: np.ndarray) -> int:
     """Corners on the longest boundary loop of one connected piece (its outer boundary).
 
     ``tri`` (F, 3) local vertex ids; boundary edges are the edges used by one triangle only.
     """
-    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    edges, count = np.unique(e, axis=0, return_counts=True)
-    boundary = edges[count == 1]
+    boundary = boundary_edges(tri)
     if len(boundary) == 0:
         return 0
     n = int(tri.max()) + 1
@@ -62,10 +75,7 @@ def polygon_stats(vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarr
     face_labels = np.asarray(face_labels, np.int64).reshape(-1)
     if len(faces) == 0:
         return {}
-    keys, first, vertex_key = np.unique(np.round(vertices / 1e-4).astype(np.int64), axis=0, return_index=True,
-                                        return_inverse=True)
-    vertex_key = vertex_key.reshape(-1)
-    positions = vertices[first]
+    positions, vertex_key = weld_by_position(vertices)
     stats: dict[int, tuple[int, int, int]] = {}
     order = np.argsort(face_labels, kind="stable")
     labels_sorted = face_labels[order]
