@@ -123,6 +123,69 @@ class EdgeRefineConfig:
 
 
 @dataclass
+class FarWallConfig:
+    """Walls beyond the depth sensor's range, from their top edge in the colour images
+    (core/detect/far_walls.py; depth backend)."""
+
+    enabled: bool = True
+    #: every this many pixels of each depth map becomes a test ray
+    ray_stride_px: int = 4
+    #: searched only when at least this share of the rays has no depth
+    min_empty_fraction: float = 0.05
+    #: candidate walls from min_distance_m to max_distance_m beyond the farthest camera along the
+    #: direction, each step_rel farther than the one before
+    min_distance_m: float = 1.0
+    max_distance_m: float = 15.0
+    step_rel: float = 0.01
+    #: rays count between floor + band_margin_m and ceiling - band_margin_m
+    band_margin_m: float = 0.1
+    #: a candidate needs this many such rays, at least min_empty_share of them without depth, and hides
+    #: at most max_hidden_share of them (a measured depth farther than the wall by depth_rel_tol)
+    min_band_rays: int = 300
+    min_empty_share: float = 0.5
+    max_hidden_share: float = 0.01
+    depth_rel_tol: float = 0.03
+    #: rays whose measured point lies within parallel_tol_m of a known wall facing the candidate's way
+    #: (normals within acos(parallel_min_cos)) count as rays the candidate would stand behind
+    parallel_tol_m: float = 0.05
+    parallel_min_cos: float = 0.985
+    #: the top edge's colour step (sum over RGB of the median, grey levels): at least min_contrast and
+    #: min_ratio times the median step over the consistent candidates
+    min_contrast: float = 40.0
+    min_ratio: float = 2.5
+    #: ... and the step at its foot, where some view sees the foot unmeasured
+    min_foot_contrast: float = 20.0
+    #: keyframes compared at most this wide, pixels; points along the edge every line_step_m; the step is
+    #: measured edge_offset_px to either side of the projected line; a view counts at a candidate with
+    #: at least min_samples points whose wall side has no depth and whose ceiling side none or the ceiling's
+    max_width_px: int = 640
+    line_step_m: float = 0.05
+    min_samples: int = 8
+    edge_offset_px: float = 3.0
+    #: the wall next to the edge must match the wall wall_below_m lower (sum over RGB within
+    #: max_wall_colour_diff) in at least min_same_share of the views
+    wall_below_m: float = 0.15
+    #: a wall found within known_wall_m of a known parallel wall (of the fragment or the map) is that wall,
+    #: seen beyond the sensor's reach: nothing is added
+    known_wall_m: float = 0.3
+    max_wall_colour_diff: float = 30.0
+    min_same_share: float = 0.5
+    #: the wall goes to the centre of the candidates around the peak with this share of its contrast
+    plateau_share: float = 0.8
+    #: support: depthless rays meeting the wall (or the floor and ceiling in front of it) at least
+    #: reach_share times the sensor's reach (the 99th percentile of the measured depths) away
+    reach_share: float = 0.8
+    min_points: int = 100
+    #: a textured wall found so moves within +-photo_search_m to where the keyframes agree best
+    #: (core/detect/photo_refine.py; 0 = keep the top edge's offset), when the cost drops by photo_min_gain
+    #: and photo_min_agreement of its points prefer the move: looser than for the mvs backend's planes,
+    #: as the top edge's offset is itself uncertain by a pixel (several centimetres)
+    photo_search_m: float = 0.2
+    photo_min_gain: float = 0.005
+    photo_min_agreement: float = 0.55
+
+
+@dataclass
 class PhotoRefineConfig:
     """Photometric refinement of fragment plane offsets for RGB-only input (core/detect/photo_refine.py)."""
 
@@ -331,6 +394,7 @@ class ReconConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     photo_refine: PhotoRefineConfig = field(default_factory=PhotoRefineConfig)
     edge_refine: EdgeRefineConfig = field(default_factory=EdgeRefineConfig)
+    far_walls: FarWallConfig = field(default_factory=FarWallConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
 

@@ -522,6 +522,25 @@ class Reconstructor:
             msg += f"; the unfinished fragment ({dropped_keyframes} keyframe(s)) was dropped"
         logger.info(msg)
 
+    def _with_far_walls(self, fragment_planes: list, frames: list[Frame], views: list[DepthView], index: int) -> list:
+        """The fragment's planes plus the walls its colour images show beyond the depth maps' reach
+        (core.detect.far_walls); ``views`` are the frames' depth views, in order."""
+        from .detect.far_walls import find_far_walls
+        from .detect.planes import FragmentPlane
+
+        with_depth = [f for f in frames if f.depth_m is not None]
+        if len(with_depth) != len(views) or not all(isinstance(p, FragmentPlane) for p in fragment_planes):
+            return fragment_planes             # planes of a caller's own detector pass through
+        map_planes = [p for p in self._planes() if hasattr(p, "normal") and hasattr(p, "points")]
+        planes, found = find_far_walls(fragment_planes, map_planes, [f.color for f in with_depth],
+                                       [f.K_color for f in with_depth], [v.depth_m for v in views],
+                                       [v.K for v in views], [v.pose_c2w for v in views],
+                                       float(self.config.voxel_size_m), self.config.far_walls, self.config.edge_refine)
+        for wall in found:
+            logger.info("fragment %d: a wall %.2f m beyond the cameras, past the depth maps' range, from its top "
+                        "edge (contrast %.0f, %d points)", index, wall["distance_m"], wall["contrast"], wall["points"])
+        return planes
+
     def _process_fragment(self, frames: list[Frame], frame_indices: list[int], load_ms: float,
                           detector: Callable) -> FragmentUpdate:
         cfg = self.config
@@ -577,6 +596,8 @@ class Reconstructor:
                 fragment_planes = detector(points, normals, weights, vs, cfg.detect)
                 if self.backend == "mvs" and cfg.photo_refine.enabled and fragment_planes:
                     fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine, cfg.edge_refine)
+                if self.backend == "depth" and cfg.far_walls.enabled and fragment_planes:
+                    fragment_planes = self._with_far_walls(fragment_planes, frames, views, index)
                 timings["detect"] = 1000.0 * (time.perf_counter() - t0)
             n_frag_planes = len(fragment_planes)
             if n_frag_planes == 0:

@@ -85,6 +85,7 @@ class PLANARRECON_PT_settings(bpy.types.Panel):
         col.prop(settings, "keyframe_translation_m", text="Distance")
         col.prop(settings, "keyframe_rotation_deg", text="Angle")
         layout.prop(settings, "voxel_size_m")
+        layout.prop(settings, "far_walls")
         col = layout.column(align=True, heading="Mesh")
         col.prop(settings, "lowpoly_tolerance_m")
         col.prop(settings, "texel_size_m")

@@ -72,6 +72,10 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
         name="Fill Hidden Areas", default=True,
         description="Close the parts of planes hidden behind other planes (the floor under a bed, the wall "
                     "behind a wardrobe or under a desk); openings the cameras saw through stay open")
+    far_walls: BoolProperty(
+        name="Walls Beyond Depth Range", default=True,
+        description="Depth input: find the walls past the depth sensor's range (a far wall of a large room) "
+                    "by their top edge in the colour images")
     create_cameras: BoolProperty(
         name="Create Cameras", default=True,
         description="On import, add one camera per keyframe with its image as background")
@@ -111,6 +115,7 @@ def recon_config_from_settings(settings, geometry: str | None = None, device: st
         keyframe_rotation_deg=float(settings.keyframe_rotation_deg),
         voxel_size_m=float(settings.voxel_size_m),
         mesh=mesh,
+        far_walls=dataclasses.replace(ReconConfig().far_walls, enabled=bool(getattr(settings, "far_walls", True))),
     )
 
 

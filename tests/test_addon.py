@@ -269,9 +269,12 @@ def test_reconstruct_operator_arguments_override_scene_settings(ext, scene, room
     assert (seen[0].geometry, seen[0].device, seen[0].voxel_size_m) == ("mvs", "cpu", pytest.approx(0.05))
     assert (seen[1].geometry, seen[1].device) == ("depth", "cuda")
     assert seen[0].mesh.fill_hidden_m > 0
+    assert seen[0].far_walls.enabled
     scene.planarrecon.fill_hidden = False
+    scene.planarrecon.far_walls = False
     bpy.ops.planarrecon.reconstruct()
     assert seen[2].mesh.fill_hidden_m == 0.0
+    assert not seen[2].far_walls.enabled
 
 
 def test_reconstruct_is_undoable(ext, scene, room, fake_engine):

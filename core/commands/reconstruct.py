@@ -58,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="polygon simplification tolerance, metres (0.03)")
     parser.add_argument("--no-fill-hidden", action="store_true",
                         help="leave the parts of planes hidden behind other planes (the floor under a bed) open")
+    parser.add_argument("--no-far-walls", action="store_true",
+                        help="depth input: do not look for walls beyond the depth maps' range in the colour images")
     parser.add_argument("--texture-report", action="store_true",
                         help="also write texture_quality.json: PSNR/SSIM of the textured planes in held-out "
                              "(non-key) frames, triangles per plane, texturing time")
@@ -98,6 +100,8 @@ def config_from_args(args: argparse.Namespace):
         cfg.mesh.lowpoly_tolerance_m = float(args.lowpoly_tolerance)
     if getattr(args, "no_fill_hidden", False):
         cfg.mesh.fill_hidden_m = 0.0
+    if getattr(args, "no_far_walls", False):
+        cfg.far_walls.enabled = False
     if getattr(args, "threads", None) is not None:
         if args.threads < 1:
             raise SystemExit("planarrecon reconstruct: --threads must be >= 1")

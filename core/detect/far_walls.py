@@ -1,0 +1,387 @@
+"""Walls beyond the depth sensor's range, found by their top edge in the colour images (RGB-D input).
+
+A depth sensor returns nothing past its working range (a phone's LiDAR about 5 m, a structured-light
+camera 4-5 m), so in a room wider than that the far wall, and the floor and ceiling in front of it,
+come back as a hole in every depth map: the depth backend alone never sees them. The colour images
+do see them, and the room's ceiling and floor heights and its wall direction are known from the
+near part. Per fragment and per horizontal room direction u (the wall's normal is -u, facing the
+cameras):
+
+1. the wall ``u . X = s`` for candidate distances s (steps of ``step_rel`` of the distance to the
+   cameras) must be consistent with the depth maps: of the keyframe rays that meet it between floor
+   and ceiling, it must hide (almost) none, and most of those that no furniture stops in front of it
+   must have no depth (it lies beyond the sensor's reach there); a ray stopped by a known wall
+   parallel to it counts against it (it would stand behind that wall, as behind a window in it). These counts come from per-ray intervals of s, so every
+   candidate is tested at once (``_ray_counts``);
+2. among the consistent candidates, the nearest whose top edge (its line with the ceiling), projected
+   into the keyframes where it is unmeasured, shows a clear colour step: at least ``min_contrast`` and
+   ``min_ratio`` times the median step over the candidates, with the wall below the edge of the colour
+   of the wall farther down (going outwards, the line moves from the ceiling down the wall's face, so
+   the first clear step is the top edge, the later ones pictures and windows); where its foot (the
+   line with the floor) is in view and unmeasured, it must show a step of ``min_foot_contrast`` too
+   (the top edge of a window without depth in a wall has no foot);
+3. the accepted wall gets the rays of the depthless pixels that meet it between floor and ceiling
+   (within the room's extent along it, not through a known wall) as support points; a textured wall
+   then moves to where the keyframes' patches of it agree best (core.detect.photo_refine, within
+   ``photo_search_m``); and the floor and ceiling planes get the depthless rays that meet them in
+   front of it, so they reach the wall.
+
+Units: metres; planes ``normal . x + offset = 0`` in the z-up world with the normal on the cameras'
+side; poses camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at
+(j + 0.5, i + 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..config import EdgeRefineConfig, FarWallConfig, PhotoRefineConfig
+from ..geometry.mvs_ceiling import nan_median
+from .edge_refine import _level_plane, _plateau_centre, prepare_colour_views
+from .photo_refine import _project, _sample, prepare_views, refine_plane
+from .planes import FragmentPlane
+
+
+@dataclass
+class DepthRays:
+    """Sampled rays of a fragment's depth maps, in the world.
+
+    origins: (N, 3) camera centres, metres.   dirs: (N, 3) ray directions scaled to unit camera z, so a
+    point at z-depth z is origin + z * dir.   depth: (N,) measured z-depth, metres (0 = none)."""
+
+    origins: np.ndarray
+    dirs: np.ndarray
+    depth: np.ndarray
+
+
+def sample_rays(depths: list[np.ndarray], Ks: list[np.ndarray], poses_c2w: list[np.ndarray],
+                stride_px: int) -> DepthRays:
+    """Every ``stride_px``-th pixel of each depth map (metres, 0 = invalid) as a world ray."""
+    origins, dirs, values = [], [], []
+    for depth, K, T in zip(depths, Ks, poses_c2w):
+        h, w = depth.shape
+        v, u = np.mgrid[stride_px // 2:h:stride_px, stride_px // 2:w:stride_px]
+        cam = np.stack([(u.ravel() + 0.5 - K[0, 2]) / K[0, 0], (v.ravel() + 0.5 - K[1, 2]) / K[1, 1],
+                        np.ones(u.size)], 1)
+        dirs.append(cam @ np.asarray(T, np.float64)[:3, :3].T)
+        origins.append(np.broadcast_to(np.asarray(T, np.float64)[:3, 3], (u.size, 3)))
+        values.append(np.asarray(depth, np.float64)[v.ravel(), u.ravel()])
+    if not dirs:
+        return DepthRays(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    return DepthRays(np.concatenate(origins), np.concatenate(dirs), np.nan_to_num(np.concatenate(values)))
+
+
+def _interval_counts(lo: np.ndarray, hi: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """For each grid value g (sorted), how many of the intervals [lo, hi) contain it (empty ones: none)."""
+    keep = hi > lo
+    start = np.searchsorted(grid, lo[keep], side="left")
+    stop = np.searchsorted(grid, hi[keep], side="left")
+    diff = np.zeros(len(grid) + 1)
+    np.add.at(diff, start, 1.0)
+    np.add.at(diff, stop, -1.0)
+    return np.cumsum(diff)[:-1]
+
+
+def _ray_counts(rays: DepthRays, u: np.ndarray, floor_z: float, ceiling_z: float, grid: np.ndarray,
+                rel_tol: float, margin_m: float, on_parallel: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per candidate wall ``u . X = s`` (s in ``grid``, sorted), among the rays that meet it between floor
+    and ceiling: (those with no depth, those whose depth lies on it within rel_tol, those whose depth lies
+    behind it: the wall would hide them, those stopped in front of it by a wall parallel to it: the
+    candidate stands behind a known wall there). ``on_parallel`` (N,) flags the rays whose measured
+    point lies on such a wall. Rays stopped in front by anything else (furniture) count in none.
+
+    A ray with direction r from o meets the wall at z-depth (s - u.o) / (u.r), at height o_z + that * r_z;
+    both are linear in s, so each test is an interval of s per ray, and the counts over all candidates
+    come from sorted interval ends.
+    """
+    a = rays.dirs @ u
+    ok = a > 1e-3
+    o, r, z_m, a = rays.origins[ok], rays.dirs[ok], rays.depth[ok], a[ok]
+    base = o @ u
+    lo_h, hi_h = floor_z + margin_m, ceiling_z - margin_m
+    rz = r[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_at_lo = base + a * (lo_h - o[:, 2]) / rz
+        s_at_hi = base + a * (hi_h - o[:, 2]) / rz
+    rising, falling = rz > 1e-9, rz < -1e-9
+    inside_level = (o[:, 2] > lo_h) & (o[:, 2] < hi_h)      # a level ray stays at the camera's height
+    s_lo = np.where(rising, s_at_lo, np.where(falling, s_at_hi, np.where(inside_level, -np.inf, np.inf)))
+    s_hi = np.where(rising, s_at_hi, np.where(falling, s_at_lo, np.where(inside_level, np.inf, -np.inf)))
+    s_lo = np.maximum(s_lo, base)                           # in front of the camera only
+    empty = z_m <= 0
+    no_depth = _interval_counts(s_lo[empty], s_hi[empty], grid)
+    m = ~empty
+    # measured depth z_m against the wall's depth (s - base) / a: behind it by more than rel_tol when
+    # s < base + a z_m / (1 + rel_tol), on it up to base + a z_m / (1 - rel_tol), in front of it beyond
+    s_hide = base[m] + a[m] * z_m[m] / (1.0 + rel_tol)
+    s_front = base[m] + a[m] * z_m[m] / (1.0 - rel_tol)
+    hidden = _interval_counts(s_lo[m], np.minimum(s_hi[m], s_hide), grid)
+    on_wall = _interval_counts(np.maximum(s_lo[m], s_hide), np.minimum(s_hi[m], s_front), grid)
+    par = on_parallel[ok][m]
+    behind_wall = _interval_counts(np.maximum(s_lo[m], s_front)[par], s_hi[m][par], grid)
+    return no_depth, on_wall, hidden, behind_wall
+
+
+def _wall_yaw(planes: list, max_abs_nz: float) -> float | None:
+    """Yaw (radians) of the normal of the vertical plane with the most points, or None."""
+    walls = [p for p in planes if abs(float(p.normal[2])) <= max_abs_nz and len(p.points)]
+    if not walls:
+        return None
+    best = max(walls, key=lambda p: len(p.points))
+    return float(np.arctan2(best.normal[1], best.normal[0]))
+
+
+def _wall_extent(wall, slack_m: float) -> tuple[np.ndarray, float, float, float, float]:
+    """(horizontal axis along the wall, its [lo, hi] and the height range [z_lo, z_hi] of the wall's
+    points, widened by slack_m)."""
+    n = np.asarray(wall.normal, np.float64)
+    along = np.cross(n, [0.0, 0.0, 1.0])
+    along /= max(np.linalg.norm(along), 1e-9)
+    pts = np.asarray(wall.points, np.float64)
+    t = pts @ along
+    return along, float(t.min()) - slack_m, float(t.max()) + slack_m, float(pts[:, 2].min()) - slack_m, \
+        float(pts[:, 2].max()) + slack_m
+
+
+def _hits(rays: DepthRays, select: np.ndarray, normal: np.ndarray, offset: float, min_depth_m: float,
+          walls: list = (), slack_m: float = 0.2) -> np.ndarray:
+    """World points where the selected rays meet the plane normal . x + offset = 0 at a z-depth of at
+    least min_depth_m, without passing through one of ``walls`` (vertical planes, within the extent of
+    their points widened by slack_m) on the way: a depthless ray that a known wall stops sees nothing
+    behind it."""
+    o, r = rays.origins[select], rays.dirs[select]
+    den = r @ normal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -(o @ normal + offset) / den
+    ok = np.isfinite(lam) & (lam >= min_depth_m)
+    o, r, lam = o[ok], r[ok], lam[ok]
+    free = np.ones(len(lam), bool)
+    for wall in walls:
+        n_w = np.asarray(wall.normal, np.float64)
+        if abs(float(n_w @ normal)) > 0.999 and abs(float(wall.offset) - offset * float(n_w @ normal)) < 1e-6:
+            continue                                   # the plane itself
+        along, t_lo, t_hi, z_lo, z_hi = _wall_extent(wall, slack_m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_w = -(o @ n_w + float(wall.offset)) / (r @ n_w)
+        x = o + np.nan_to_num(lam_w)[:, None] * r
+        t = x @ along
+        free &= ~((lam_w > 0) & (lam_w < lam - 0.05) & (t >= t_lo) & (t <= t_hi) & (x[:, 2] >= z_lo) & (x[:, 2] <= z_hi))
+    return o[free] + lam[free, None] * r[free]
+
+
+def _voxel_unique(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point per voxel_m cube (the first), float32."""
+    if len(points) == 0:
+        return points.astype(np.float32).reshape(0, 3)
+    _, first = np.unique(np.floor(points / voxel_m).astype(np.int64), axis=0, return_index=True)
+    return points[np.sort(first)].astype(np.float32)
+
+
+def _depth_under(depths: list[np.ndarray], depth_Ks: list[np.ndarray], views_K: np.ndarray,
+                 uv: np.ndarray) -> np.ndarray:
+    """Measured depth (V, N) metres under image points uv (V, N, 2) of the colour views (intrinsics
+    views_K (V, 3, 3); each depth map shares its colour image's pose): 0 = none, -1 = outside the map."""
+    out = np.full(uv.shape[:2], -1.0)
+    for v, (depth, K_d) in enumerate(zip(depths, depth_Ks)):
+        to_depth = np.asarray(K_d, np.float64) @ np.linalg.inv(views_K[v])
+        p = uv[v] @ to_depth[:2, :2].T + to_depth[:2, 2]
+        col, row = np.floor(p[:, 0]).astype(np.int64), np.floor(p[:, 1]).astype(np.int64)
+        h, w = depth.shape
+        ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        out[v, ok] = np.maximum(np.nan_to_num(depth[row[ok], col[ok]]), 0.0)
+    return out
+
+
+def _level_depth(views_K: np.ndarray, c2w: np.ndarray, uv: np.ndarray, height_m: float) -> np.ndarray:
+    """z-depth (V, N) at which the rays through image points uv (V, N, 2) meet the level plane z =
+    height_m (inf where they do not, in front)."""
+    rays = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], -1) @ np.linalg.inv(views_K).transpose(0, 2, 1)
+    dz = np.einsum("vnk,vk->vn", rays, c2w[:, 2, :3])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (height_m - c2w[:, 2, 3][:, None]) / dz
+    return np.where(np.isfinite(lam) & (lam > 0), lam, np.inf)
+
+
+def _edge_contrast(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndarray], u: np.ndarray,
+                   ts: np.ndarray, s_grid: np.ndarray, level_z: float, wall_up: float,
+                   config: FarWallConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per candidate wall u . X = s (s_grid (J,)): the colour step across its line with a level plane at
+    level_z (the ceiling: wall_up = -1, the wall lies below the line; the floor: +1) in the keyframes:
+    the sum over RGB of the median over the line's points (every ``ts`` metres along the wall) of the
+    difference between the pixels ``edge_offset_px`` to either side, averaged over the views that count
+    at least ``min_samples`` points. A point counts in a view when the wall side has no depth there (it
+    lies beyond the sensor's reach) and the level side none either or the level plane's (nothing
+    nearer, such as a known wall around a window, stands in front). Also returned: the share of those
+    views where the wall next to the edge has the colour of the wall ``wall_below_m`` farther from it,
+    and how many views count at each candidate."""
+    along = np.cross(-u, [0.0, 0.0, 1.0])
+    z_axis = np.array([0.0, 0.0, 1.0])
+    line = (s_grid[:, None, None] * u + ts[None, :, None] * along + level_z * z_axis).reshape(-1, 3)   # (J*T, 3)
+    J, T_n = len(s_grid), len(ts)
+    g = views[0]
+    uv0, z0 = _project(g, line)
+    uv_step, _ = _project(g, line + wall_up * 0.02 * z_axis)
+    to_wall = uv_step - uv0
+    to_wall /= np.maximum(np.linalg.norm(to_wall, axis=-1, keepdims=True), 1e-9)
+    uv_far, z_far = _project(g, line + wall_up * config.wall_below_m * z_axis)
+    uv_wall, uv_level = uv0 + config.edge_offset_px * to_wall, uv0 - config.edge_offset_px * to_wall
+    depth_level = _depth_under(depths, depth_Ks, g.K, uv_level)
+    level_at = _level_depth(g.K, g.c2w, uv_level, level_z)
+    unmeasured = (_depth_under(depths, depth_Ks, g.K, uv_wall) == 0.0) & \
+        ((depth_level == 0.0) | (np.abs(depth_level - level_at) <= config.depth_rel_tol * level_at))
+    rgb, ok = [], unmeasured & (z0 > 0.1) & (z_far > 0.1)
+    index = np.arange(len(g.images)).reshape(-1, 1)
+    for uv in (uv_wall, uv_level, uv_far):
+        vals = [_sample(v.images, index, uv) for v in views]
+        rgb.append(np.stack([a for a, _ in vals], -1))
+        ok &= vals[0][1]
+    step = np.where(ok[..., None], np.abs(rgb[0] - rgb[1]), np.nan).reshape(len(g.images), J, T_n, 3)
+    same = np.where(ok[..., None], np.abs(rgb[0] - rgb[2]), np.nan).reshape(len(g.images), J, T_n, 3)
+    counted = ok.reshape(len(g.images), J, T_n).sum(-1) >= config.min_samples                # (V, J)
+    with np.errstate(all="ignore"):
+        step_v = np.nan_to_num(nan_median(step, axis=2).sum(-1))
+        same_v = np.nan_to_num(nan_median(same, axis=2).sum(-1), nan=np.inf)
+    n_views = np.maximum(counted.sum(0), 1)
+    contrast = np.where(counted, step_v, 0.0).sum(0) / n_views
+    same_share = (counted & (same_v <= config.max_wall_colour_diff)).sum(0) / n_views
+    return contrast, same_share, counted.sum(0)
+
+
+def _first_clear_peak(contrast: np.ndarray, same_share: np.ndarray, n_views: np.ndarray,
+                      config: FarWallConfig) -> int | None:
+    """The nearest candidate (index) whose top-edge step is clear, climbed to its local maximum.
+
+    Going outwards, the projected line moves from the ceiling down the wall's face: the first clear step
+    is the wall's top edge; the steps farther out are the pictures, windows and furniture on the wall.
+    Clear: at least min_contrast and min_ratio times the median step of the candidates that some view
+    sees, with the wall below the edge of one colour (same_share)."""
+    seen = n_views > 0
+    if seen.sum() < 3:
+        return None
+    threshold = max(config.min_contrast, config.min_ratio * float(np.median(contrast[seen])))
+    clear = np.flatnonzero(seen & (contrast >= threshold) & (same_share >= config.min_same_share))
+    if len(clear) == 0:
+        return None
+    j = int(clear[0])
+    while j + 1 < len(contrast) and contrast[j + 1] >= contrast[j]:
+        j += 1
+    return j
+
+
+def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, colors: list[np.ndarray],
+                   color_Ks: list[np.ndarray], depths: list[np.ndarray], depth_Ks: list[np.ndarray],
+                   poses_c2w: list[np.ndarray], voxel_m: float, config: FarWallConfig,
+                   edge_config: EdgeRefineConfig | None = None) -> tuple[list[FragmentPlane], list[dict]]:
+    """The fragment's planes with the walls found beyond the depth range added (and the floor and
+    ceiling extended to them), and one record per accepted wall (distance, contrast, points).
+
+    ``map_planes`` (the global map's planes so far) stand in for a floor, ceiling or wall direction
+    the fragment's own planes lack. Nothing changes when the keyframes' depth maps have no large
+    depthless area between floor and ceiling."""
+    edge_config = edge_config or EdgeRefineConfig()
+    if not config.enabled or not colors or len(colors) != len(depths) or any(np.ndim(c) != 3 for c in colors):
+        return fragment_planes, []
+    level_cfg = (edge_config.level_min_cos, edge_config.level_band_m)
+    floor = _level_plane(fragment_planes, True, *level_cfg) or _level_plane(map_planes, True, *level_cfg)
+    ceiling = _level_plane(fragment_planes, False, *level_cfg) or _level_plane(map_planes, False, *level_cfg)
+    yaw = _wall_yaw(fragment_planes, edge_config.max_wall_abs_nz)
+    if yaw is None:
+        yaw = _wall_yaw(map_planes, edge_config.max_wall_abs_nz)
+    if floor is None or ceiling is None or yaw is None:
+        return fragment_planes, []
+    floor_z = float(np.median(floor.points[:, 2]))
+    ceiling_z = float(np.median(ceiling.points[:, 2]))
+    if ceiling_z - floor_z < 2.0 * config.band_margin_m + 0.5:
+        return fragment_planes, []
+
+    rays = sample_rays(depths, depth_Ks, poses_c2w, config.ray_stride_px)
+    valid = rays.depth > 0
+    if valid.sum() < 100 or (~valid).mean() < config.min_empty_fraction:
+        return fragment_planes, []
+    measured = rays.origins[valid] + rays.depth[valid, None] * rays.dirs[valid]
+    reach = float(np.percentile(rays.depth[valid], 99.0))      # the sensor's working range, as measured
+    centres = np.stack([np.asarray(T, np.float64)[:3, 3] for T in poses_c2w])
+    walls = [p for p in list(fragment_planes) + list(map_planes)
+             if abs(float(p.normal[2])) <= edge_config.max_wall_abs_nz and len(p.points) >= config.min_points]
+    views = gray = None
+    planes = list(fragment_planes)
+    found: list[dict] = []
+    for k in range(4):
+        u = np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2), 0.0])
+        near = float((centres @ u).max())
+        grid = near + config.min_distance_m * np.exp(
+            np.arange(0.0, np.log(config.max_distance_m / config.min_distance_m), np.log1p(config.step_rel)))
+        on_parallel = np.zeros(len(rays.depth), bool)
+        for wall in walls:
+            if float(np.asarray(wall.normal) @ -u) >= config.parallel_min_cos:
+                on_parallel[valid] |= np.abs(measured @ np.asarray(wall.normal, np.float64) + float(wall.offset)) \
+                    <= config.parallel_tol_m
+        no_depth, on_wall, hidden, behind_wall = _ray_counts(rays, u, floor_z, ceiling_z, grid, config.depth_rel_tol,
+                                                             config.band_margin_m, on_parallel)
+        seen = no_depth + on_wall + hidden + behind_wall    # the rays that no furniture in front stops
+        consistent = (no_depth >= config.min_band_rays) & (no_depth >= config.min_empty_share * seen) & \
+                     (hidden <= config.max_hidden_share * seen)
+        if consistent.sum() < 3:
+            continue
+        if views is None:
+            views = prepare_colour_views(colors, color_Ks, poses_c2w, config.max_width_px)
+        # the wall's extent along itself: that of the measured room (its side walls), a little wider
+        along = np.cross(-u, [0.0, 0.0, 1.0])
+        t_lo, t_hi = np.percentile(measured @ along, [1.0, 99.0])
+        ts = np.arange(t_lo - 0.1, t_hi + 0.1, config.line_step_m)
+        s_grid = grid[consistent]
+        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid, ceiling_z, -1.0, config)
+        j = _first_clear_peak(contrast, same_share, n_views, config)
+        if j is None or j in (0, len(s_grid) - 1):
+            continue
+        # the wall stands on the floor: where its foot is in view and unmeasured, a step there too
+        foot, _, foot_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid[j - 1:j + 2], floor_z, 1.0, config)
+        if foot_views.max() > 0 and foot.max() < config.min_foot_contrast:
+            continue
+        peak, median = float(contrast[j]), float(np.median(contrast[n_views > 0]))
+        s = _plateau_centre(s_grid, contrast, j, config.plateau_share)
+        normal = -u
+        # a known wall there (measured where it came within the sensor's reach): nothing new
+        if any(float(np.asarray(w.normal) @ normal) >= config.parallel_min_cos
+               and abs(float(w.offset) / float(np.asarray(w.normal) @ normal) - s) <= config.known_wall_m for w in walls):
+            continue
+        # support: depthless rays meeting the wall between floor and ceiling, within the room's extent
+        hit = _hits(rays, ~valid, normal, s, config.reach_share * reach, walls)
+        hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo - 0.1) & (hit @ along <= t_hi + 0.1)]
+        support = _voxel_unique(hit, voxel_m)
+        if len(support) < config.min_points:
+            continue
+        wall = FragmentPlane(normal=normal, offset=s, points=support, support=int(len(support)))
+        if config.photo_search_m > 0:
+            # a textured wall's own pixels place it more exactly than its top edge (one pixel of that edge
+            # is several centimetres at these distances); a uniform one keeps the edge's offset
+            if gray is None:
+                gray = prepare_views(colors, color_Ks, poses_c2w, config.max_width_px)
+            photo = replace(PhotoRefineConfig(), search_m=config.photo_search_m, min_gain=config.photo_min_gain,
+                            min_agreement=config.photo_min_agreement)
+            wall, _ = refine_plane(wall, gray, photo, np.random.default_rng(0))
+            s = float(wall.offset)
+        planes.append(wall)
+        found.append({"direction_deg": float(np.degrees(yaw) + 90.0 * k), "distance_m": s - near,
+                      "contrast": peak, "median_contrast": median, "points": int(len(support))})
+        # the floor and the ceiling in front of the wall: their depthless rays up to it
+        for level in (floor, ceiling):
+            i = next((i for i, p in enumerate(planes) if p is level), None)
+            if i is None:            # the map's plane: the fragment did not see it
+                continue
+            n_l = np.asarray(level.normal, np.float64)
+            pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), config.reach_share * reach,
+                        walls + [planes[-1]])
+            pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo - 0.1) & (pts @ along <= t_hi + 0.1)],
+                                voxel_m)
+            if len(pts):
+                planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
+                                    support=int(level.support + len(pts)))
+                if level is floor:
+                    floor = planes[i]
+                else:
+                    ceiling = planes[i]
+    return planes, found

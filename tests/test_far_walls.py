@@ -1,0 +1,130 @@
+"""Walls beyond the depth sensor's range, from their top edge in the colour images (core/detect/far_walls.py)."""
+
+import numpy as np
+
+from planarrecon_blender.core.config import FarWallConfig
+from planarrecon_blender.core.detect.far_walls import DepthRays, _ray_counts, find_far_walls
+from planarrecon_blender.core.detect.planes import FragmentPlane
+
+H, W, F = 240, 320, 230.0
+K = np.array([[F, 0.0, W / 2], [0.0, F, H / 2], [0.0, 0.0, 1.0]])
+CEILING_M = 2.7
+RANGE_M = 5.0
+COLOURS = {"floor": (110, 90, 70), "ceiling": (235, 235, 235), "wall": (190, 170, 150), "window": (40, 60, 90)}
+
+
+def _pose(x: float, yaw_deg: float) -> np.ndarray:
+    """Camera at (x, 0, 1.5) looking level along +y turned by yaw_deg about z (OpenCV axes)."""
+    a = np.radians(yaw_deg)
+    fwd = np.array([np.sin(a), np.cos(a), 0.0])
+    right = np.array([np.cos(a), -np.sin(a), 0.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, [0.0, 0.0, -1.0], fwd], 1)
+    pose[:3, 3] = [x, 0.0, 1.5]
+    return pose
+
+
+def _room(far_wall_m: float):
+    """Planes (normal towards the cameras, offset, name): floor, ceiling, side walls x = +-3, back wall
+    y = -2, far wall y = far_wall_m."""
+    return [(np.array([0.0, 0.0, 1.0]), 0.0, "floor"), (np.array([0.0, 0.0, -1.0]), CEILING_M, "ceiling"),
+            (np.array([-1.0, 0.0, 0.0]), 3.0, "wall"), (np.array([1.0, 0.0, 0.0]), 3.0, "wall"),
+            (np.array([0.0, 1.0, 0.0]), 2.0, "wall"), (np.array([0.0, -1.0, 0.0]), far_wall_m, "far")]
+
+
+def _render(pose: np.ndarray, far_wall_m: float, window: bool):
+    """(rgb (H, W, 3) uint8, depth (H, W) metres with nothing beyond RANGE_M, plane index per pixel).
+    ``window``: a dark window in the far wall (x in [-2, 2], z in [0.9, 2.4]) that returns no depth."""
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    rays_c = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rays_w = (pose[:3, :3] @ rays_c).T
+    c = pose[:3, 3]
+    planes = _room(far_wall_m)
+    t = np.full((len(planes), H * W), np.inf)
+    for k, (n, d, _) in enumerate(planes):
+        den = rays_w @ n
+        tk = -(n @ c + d) / np.where(np.abs(den) > 1e-9, den, np.nan)
+        t[k] = np.where(np.isfinite(tk) & (tk > 0), tk, np.inf)
+    which = np.argmin(t, 0)
+    z = t[which, np.arange(H * W)]                     # rays have camera z = 1: t is the z-depth
+    points = c + rays_w * z[:, None]
+    names = [name if name != "far" else "wall" for _, _, name in planes]
+    rgb = np.array([COLOURS[names[k]] for k in which], np.uint8)
+    depth = np.where(z <= RANGE_M, z, 0.0)
+    if window:
+        hole = (which == 5) & (np.abs(points[:, 0]) < 2.0) & (points[:, 2] > 0.9) & (points[:, 2] < 2.4)
+        rgb[hole] = COLOURS["window"]
+        depth[hole] = 0.0
+    return rgb.reshape(H, W, 3), depth.reshape(H, W).astype(np.float32), which, points
+
+
+def _fragment(far_wall_m: float, window: bool = False):
+    colours, depths, poses, planes_pts = [], [], [], {}
+    for x, yaw in [(-0.6, -8.0), (-0.3, -3.0), (0.0, 0.0), (0.3, 4.0), (0.6, 9.0)]:
+        pose = _pose(x, yaw)
+        rgb, depth, which, points = _render(pose, far_wall_m, window)
+        colours.append(rgb)
+        depths.append(depth)
+        poses.append(pose)
+        seen = depth.reshape(-1) > 0
+        for k in np.unique(which[seen]):
+            planes_pts.setdefault(int(k), []).append(points[seen & (which == k)][::7])
+    room = _room(far_wall_m)
+    fragment = [FragmentPlane(normal=room[k][0], offset=room[k][1], points=np.concatenate(p).astype(np.float32),
+                              support=sum(len(q) for q in p)) for k, p in planes_pts.items()]
+    return fragment, colours, depths, poses
+
+
+def _far_walls(fragment, colours, depths, poses):
+    Ks = [K] * len(colours)
+    return find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig())
+
+
+def test_a_wall_beyond_the_depth_range_is_found_by_its_top_edge():
+    """Far wall at y = 6.5 m (depth stops at 5 m): a wall facing the cameras is added within 15 cm (one
+    pixel of the top edge is about 10 cm at that distance), and the floor and ceiling reach towards it."""
+    fragment, colours, depths, poses = _fragment(6.5)
+    assert all(abs(float(p.normal @ [0.0, -1.0, 0.0])) < 0.9 for p in fragment)   # the depth never saw it
+    planes, found = _far_walls(fragment, colours, depths, poses)
+    assert len(found) == 1, found
+    wall = planes[-1]
+    assert float(wall.normal @ [0.0, -1.0, 0.0]) > 0.99
+    assert abs(float(wall.offset) - 6.5) < 0.15, wall.offset
+    assert np.all(np.abs(wall.points[:, 1] - wall.offset) < 1e-3)
+    assert wall.points[:, 2].min() < 0.5 and wall.points[:, 2].max() > CEILING_M - 0.5
+    floor_before = next(p for p in fragment if p.normal[2] > 0.9)
+    floor_after = next(p for p in planes if p.normal[2] > 0.9)
+    assert floor_after.points[:, 1].max() > floor_before.points[:, 1].max() + 0.5
+    assert floor_after.points[:, 1].max() <= wall.offset + 0.05
+
+
+def test_a_measured_far_wall_adds_nothing():
+    """Far wall at 4.5 m, within the depth range: nothing to add."""
+    fragment, colours, depths, poses = _fragment(4.5)
+    planes, found = _far_walls(fragment, colours, depths, poses)
+    assert found == [] and len(planes) == len(fragment)
+
+
+def test_no_wall_behind_a_window_in_a_measured_wall():
+    """A dark window without depth in the measured far wall at 4.5 m: its frame's edges are no wall
+    behind it (the rays through it are stopped by the known wall around it)."""
+    fragment, colours, depths, poses = _fragment(4.5, window=True)
+    planes, found = _far_walls(fragment, colours, depths, poses)
+    assert found == [] and len(planes) == len(fragment)
+
+
+def test_ray_counts_of_one_ray_per_kind():
+    """Rays along +y from the origin at heights within a 0-3 m band: one without depth, one measured at
+    4 m, one measured at 2 m on a wall parallel to the candidates; candidates at 1, 3 and 5 m."""
+    origins = np.array([[0.0, 0.0, 1.5]] * 3)
+    dirs = np.array([[0.0, 1.0, 0.0]] * 3)
+    rays = DepthRays(origins, dirs, np.array([0.0, 4.0, 2.0]))
+    grid = np.array([1.0, 3.0, 5.0])
+    no_depth, on_wall, hidden, behind = _ray_counts(rays, np.array([0.0, 1.0, 0.0]), 0.0, 3.0, grid, 0.03, 0.1,
+                                                    np.array([False, False, True]))
+    assert no_depth.tolist() == [1, 1, 1]
+    # the 4 m ray: hidden by candidates at 1 and 3 m, in front of the one at 5 m (counts nowhere)
+    assert hidden.tolist() == [2, 1, 0]
+    assert on_wall.tolist() == [0, 0, 0]
+    # the 2 m ray on a parallel wall: candidates at 3 and 5 m stand behind it
+    assert behind.tolist() == [0, 1, 1]
