@@ -129,14 +129,16 @@ class FarWallConfig:
 
     enabled: bool = True
     #: every this many pixels of each depth map becomes a test ray
-    ray_stride_px: int = 4
+    ray_stride_px: int = 6
     #: searched only when at least this share of the rays has no depth
     min_empty_fraction: float = 0.05
     #: candidate walls from min_distance_m to max_distance_m beyond the farthest camera along the
     #: direction, each step_rel farther than the one before
     min_distance_m: float = 1.0
     max_distance_m: float = 15.0
-    step_rel: float = 0.01
+    step_rel: float = 0.005
+    #: the top edge is scored first on every coarse_every-th candidate, then on all around its first clear peak
+    coarse_every: int = 5
     #: rays count between floor + band_margin_m and ceiling - band_margin_m
     band_margin_m: float = 0.1
     #: a candidate needs this many such rays, at least min_empty_share of them without depth, and hides

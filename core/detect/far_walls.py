@@ -176,7 +176,10 @@ def _voxel_unique(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point per voxel_m cube (the first), float32."""
     if len(points) == 0:
         return points.astype(np.float32).reshape(0, 3)
-    _, first = np.unique(np.floor(points / voxel_m).astype(np.int64), axis=0, return_index=True)
+    cell = np.floor(points / voxel_m).astype(np.int64)
+    cell -= cell.min(0)
+    key = (cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]) * (int(cell[:, 2].max()) + 1) + cell[:, 2]
+    _, first = np.unique(key, return_index=True)
     return points[np.sort(first)].astype(np.float32)
 
 
@@ -311,6 +314,8 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
     found: list[dict] = []
     for k in range(4):
         u = np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2), 0.0])
+        if np.count_nonzero(rays.dirs[~valid] @ u > 1e-3) < config.min_band_rays:
+            continue                                        # no depthless view that way
         near = float((centres @ u).max())
         grid = near + config.min_distance_m * np.exp(
             np.arange(0.0, np.log(config.max_distance_m / config.min_distance_m), np.log1p(config.step_rel)))
@@ -332,16 +337,27 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
         along = np.cross(-u, [0.0, 0.0, 1.0])
         t_lo, t_hi = np.percentile(measured @ along, [1.0, 99.0])
         ts = np.arange(t_lo - 0.1, t_hi + 0.1, config.line_step_m)
+        # coarse candidates first (every coarse_every-th consistent one, every other point along the line),
+        # then every one around the first clear peak among them
         s_grid = grid[consistent]
-        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid, ceiling_z, -1.0, config)
+        coarse = s_grid[::config.coarse_every]
+        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts[::2], coarse, ceiling_z, -1.0,
+                                                       replace(config, min_samples=max(1, config.min_samples // 2)))
         j = _first_clear_peak(contrast, same_share, n_views, config)
-        if j is None or j in (0, len(s_grid) - 1):
+        if j is None or j in (0, len(coarse) - 1):
+            continue
+        median = float(np.median(contrast[n_views > 0]))
+        s_grid = s_grid[(s_grid >= coarse[j - 1]) & (s_grid <= coarse[j + 1])]
+        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid, ceiling_z, -1.0, config)
+        j = int(np.argmax(np.where(n_views > 0, contrast, -1.0)))
+        peak = float(contrast[j])
+        if peak < config.min_contrast or same_share[j] < config.min_same_share:
             continue
         # the wall stands on the floor: where its foot is in view and unmeasured, a step there too
-        foot, _, foot_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid[j - 1:j + 2], floor_z, 1.0, config)
+        foot, _, foot_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid[max(j - 2, 0):j + 3], floor_z,
+                                             1.0, config)
         if foot_views.max() > 0 and foot.max() < config.min_foot_contrast:
             continue
-        peak, median = float(contrast[j]), float(np.median(contrast[n_views > 0]))
         s = _plateau_centre(s_grid, contrast, j, config.plateau_share)
         normal = -u
         # a known wall there (measured where it came within the sensor's reach): nothing new
@@ -365,7 +381,7 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             wall, _ = refine_plane(wall, gray, photo, np.random.default_rng(0))
             s = float(wall.offset)
         planes.append(wall)
-        found.append({"direction_deg": float(np.degrees(yaw) + 90.0 * k), "distance_m": s - near,
+        found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
                       "contrast": peak, "median_contrast": median, "points": int(len(support))})
         # the floor and the ceiling in front of the wall: their depthless rays up to it
         for level in (floor, ceiling):
