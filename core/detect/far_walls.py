@@ -274,16 +274,61 @@ def _first_clear_peak(contrast: np.ndarray, same_share: np.ndarray, n_views: np.
     return j
 
 
+def _edge_search(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndarray], u: np.ndarray, ts: np.ndarray,
+                 s_grid: np.ndarray, floor_z: float, ceiling_z: float, config: FarWallConfig
+                 ) -> tuple[float, float, float] | None:
+    """(s, the top edge's step there, the median step over the candidates) of the wall u . X = s among the
+    consistent candidates ``s_grid`` (sorted), by its top edge and foot (see the module's step 2); None
+    when none has a clear edge. Coarse candidates first (every ``coarse_every``-th, every other point
+    along the line), then every one around the first clear peak among them."""
+    coarse = s_grid[::config.coarse_every]
+    contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts[::2], coarse, ceiling_z, -1.0,
+                                                   replace(config, min_samples=max(1, config.min_samples // 2)))
+    j = _first_clear_peak(contrast, same_share, n_views, config)
+    if j is None or j in (0, len(coarse) - 1):
+        return None
+    median = float(np.median(contrast[n_views > 0]))
+    s_grid = s_grid[(s_grid >= coarse[j - 1]) & (s_grid <= coarse[j + 1])]
+    contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid, ceiling_z, -1.0, config)
+    j = int(np.argmax(np.where(n_views > 0, contrast, -1.0)))
+    if contrast[j] < config.min_contrast or same_share[j] < config.min_same_share:
+        return None
+    # the wall stands on the floor: where its foot is in view and unmeasured, a step there too
+    foot, _, foot_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid[max(j - 2, 0):j + 3], floor_z, 1.0,
+                                         config)
+    if foot_views.max() > 0 and foot.max() < config.min_foot_contrast:
+        return None
+    return _plateau_centre(s_grid, contrast, j, config.plateau_share), float(contrast[j]), median
+
+
+def _parallel_rays(rays: DepthRays, valid: np.ndarray, measured: np.ndarray, walls: list, normal: np.ndarray,
+                   config: FarWallConfig) -> np.ndarray:
+    """(N,) bool: the rays whose measured point lies on a known wall facing ``normal``'s way."""
+    on_parallel = np.zeros(len(rays.depth), bool)
+    for wall in walls:
+        if float(np.asarray(wall.normal) @ normal) >= config.parallel_min_cos:
+            on_parallel[valid] |= np.abs(measured @ np.asarray(wall.normal, np.float64) + float(wall.offset)) \
+                <= config.parallel_tol_m
+    return on_parallel
+
+
+def _is_known(walls: list, normal: np.ndarray, s: float, config: FarWallConfig) -> bool:
+    """Whether a known wall facing ``normal``'s way stands within known_wall_m of normal . x + s = 0."""
+    return any(float(np.asarray(w.normal) @ normal) >= config.parallel_min_cos
+               and abs(float(w.offset) / float(np.asarray(w.normal) @ normal) - s) <= config.known_wall_m for w in walls)
+
+
 def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, colors: list[np.ndarray],
                    color_Ks: list[np.ndarray], depths: list[np.ndarray], depth_Ks: list[np.ndarray],
                    poses_c2w: list[np.ndarray], voxel_m: float, config: FarWallConfig,
                    edge_config: EdgeRefineConfig | None = None) -> tuple[list[FragmentPlane], list[dict]]:
     """The fragment's planes with the walls found beyond the depth range added (and the floor and
-    ceiling extended to them), and one record per accepted wall (distance, contrast, points).
+    ceiling extended to them), and one record per accepted wall (direction, distance beyond the
+    cameras, contrast, points).
 
     ``map_planes`` (the global map's planes so far) stand in for a floor, ceiling or wall direction
-    the fragment's own planes lack. Nothing changes when the keyframes' depth maps have no large
-    depthless area between floor and ceiling."""
+    the fragment's own planes lack, and count as known walls. Nothing changes when the keyframes'
+    depth maps have no large depthless area between floor and ceiling."""
     edge_config = edge_config or EdgeRefineConfig()
     if not config.enabled or not colors or len(colors) != len(depths) or any(np.ndim(c) != 3 for c in colors):
         return fragment_planes, []
@@ -314,18 +359,15 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
     found: list[dict] = []
     for k in range(4):
         u = np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2), 0.0])
+        normal = -u
         if np.count_nonzero(rays.dirs[~valid] @ u > 1e-3) < config.min_band_rays:
             continue                                        # no depthless view that way
         near = float((centres @ u).max())
         grid = near + config.min_distance_m * np.exp(
             np.arange(0.0, np.log(config.max_distance_m / config.min_distance_m), np.log1p(config.step_rel)))
-        on_parallel = np.zeros(len(rays.depth), bool)
-        for wall in walls:
-            if float(np.asarray(wall.normal) @ -u) >= config.parallel_min_cos:
-                on_parallel[valid] |= np.abs(measured @ np.asarray(wall.normal, np.float64) + float(wall.offset)) \
-                    <= config.parallel_tol_m
-        no_depth, on_wall, hidden, behind_wall = _ray_counts(rays, u, floor_z, ceiling_z, grid, config.depth_rel_tol,
-                                                             config.band_margin_m, on_parallel)
+        no_depth, on_wall, hidden, behind_wall = _ray_counts(
+            rays, u, floor_z, ceiling_z, grid, config.depth_rel_tol, config.band_margin_m,
+            _parallel_rays(rays, valid, measured, walls, normal, config))
         seen = no_depth + on_wall + hidden + behind_wall    # the rays that no furniture in front stops
         consistent = (no_depth >= config.min_band_rays) & (no_depth >= config.min_empty_share * seen) & \
                      (hidden <= config.max_hidden_share * seen)
@@ -334,39 +376,17 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
         if views is None:
             views = prepare_colour_views(colors, color_Ks, poses_c2w, config.max_width_px)
         # the wall's extent along itself: that of the measured room (its side walls), a little wider
-        along = np.cross(-u, [0.0, 0.0, 1.0])
+        along = np.cross(normal, [0.0, 0.0, 1.0])
         t_lo, t_hi = np.percentile(measured @ along, [1.0, 99.0])
-        ts = np.arange(t_lo - 0.1, t_hi + 0.1, config.line_step_m)
-        # coarse candidates first (every coarse_every-th consistent one, every other point along the line),
-        # then every one around the first clear peak among them
-        s_grid = grid[consistent]
-        coarse = s_grid[::config.coarse_every]
-        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts[::2], coarse, ceiling_z, -1.0,
-                                                       replace(config, min_samples=max(1, config.min_samples // 2)))
-        j = _first_clear_peak(contrast, same_share, n_views, config)
-        if j is None or j in (0, len(coarse) - 1):
-            continue
-        median = float(np.median(contrast[n_views > 0]))
-        s_grid = s_grid[(s_grid >= coarse[j - 1]) & (s_grid <= coarse[j + 1])]
-        contrast, same_share, n_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid, ceiling_z, -1.0, config)
-        j = int(np.argmax(np.where(n_views > 0, contrast, -1.0)))
-        peak = float(contrast[j])
-        if peak < config.min_contrast or same_share[j] < config.min_same_share:
-            continue
-        # the wall stands on the floor: where its foot is in view and unmeasured, a step there too
-        foot, _, foot_views = _edge_contrast(views, depths, depth_Ks, u, ts, s_grid[max(j - 2, 0):j + 3], floor_z,
-                                             1.0, config)
-        if foot_views.max() > 0 and foot.max() < config.min_foot_contrast:
-            continue
-        s = _plateau_centre(s_grid, contrast, j, config.plateau_share)
-        normal = -u
-        # a known wall there (measured where it came within the sensor's reach): nothing new
-        if any(float(np.asarray(w.normal) @ normal) >= config.parallel_min_cos
-               and abs(float(w.offset) / float(np.asarray(w.normal) @ normal) - s) <= config.known_wall_m for w in walls):
-            continue
+        t_lo, t_hi = t_lo - 0.1, t_hi + 0.1
+        ts = np.arange(t_lo, t_hi, config.line_step_m)
+        edge = _edge_search(views, depths, depth_Ks, u, ts, grid[consistent], floor_z, ceiling_z, config)
+        if edge is None or _is_known(walls, normal, edge[0], config):
+            continue                  # no clear edge, or a known wall seen beyond the sensor's reach
+        s, peak, median = edge
         # support: depthless rays meeting the wall between floor and ceiling, within the room's extent
         hit = _hits(rays, ~valid, normal, s, config.reach_share * reach, walls)
-        hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo - 0.1) & (hit @ along <= t_hi + 0.1)]
+        hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo) & (hit @ along <= t_hi)]
         support = _voxel_unique(hit, voxel_m)
         if len(support) < config.min_points:
             continue
@@ -390,14 +410,10 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
                 continue
             n_l = np.asarray(level.normal, np.float64)
             pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), config.reach_share * reach,
-                        walls + [planes[-1]])
-            pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo - 0.1) & (pts @ along <= t_hi + 0.1)],
-                                voxel_m)
+                        walls + [wall])
+            pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
             if len(pts):
                 planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
                                     support=int(level.support + len(pts)))
-                if level is floor:
-                    floor = planes[i]
-                else:
-                    ceiling = planes[i]
+                floor, ceiling = (planes[i], ceiling) if level is floor else (floor, planes[i])
     return planes, found
