@@ -11,15 +11,18 @@ cameras):
    cameras) must be consistent with the depth maps: of the keyframe rays that meet it between floor
    and ceiling, it must hide (almost) none, and most of those that no furniture stops in front of it
    must have no depth (it lies beyond the sensor's reach there); a ray stopped by a known wall
-   parallel to it counts against it (it would stand behind that wall, as behind a window in it). These counts come from per-ray intervals of s, so every
-   candidate is tested at once (``_ray_counts``);
-2. among the consistent candidates, the nearest whose top edge (its line with the ceiling), projected
-   into the keyframes where it is unmeasured, shows a clear colour step: at least ``min_contrast`` and
+   parallel to it counts against it (it would stand behind that wall, as behind a window in it).
+   These counts come from per-ray intervals of s, so every candidate is tested at once
+   (``_ray_counts``);
+2. among the consistent candidates (scored coarsely first, then finely around the first clear peak),
+   the nearest whose top edge (its line with the ceiling), projected into the keyframes where it is
+   unmeasured, shows a clear colour step: at least ``min_contrast`` and
    ``min_ratio`` times the median step over the candidates, with the wall below the edge of the colour
    of the wall farther down (going outwards, the line moves from the ceiling down the wall's face, so
    the first clear step is the top edge, the later ones pictures and windows); where its foot (the
    line with the floor) is in view and unmeasured, it must show a step of ``min_foot_contrast`` too
-   (the top edge of a window without depth in a wall has no foot);
+   (the top edge of a window without depth in a wall has no foot); a known wall there (of the
+   fragment or the map, within ``known_wall_m``) is that wall seen beyond the reach: nothing is added;
 3. the accepted wall gets the rays of the depthless pixels that meet it between floor and ceiling
    (within the room's extent along it, not through a known wall) as support points; a textured wall
    then moves to where the keyframes' patches of it agree best (core.detect.photo_refine, within
