@@ -6,6 +6,8 @@ from planarrecon_blender.core.config import FarWallConfig
 from planarrecon_blender.core.detect.far_walls import DepthRays, _ray_counts, find_far_walls
 from planarrecon_blender.core.detect.planes import FragmentPlane
 
+from .scenes import look_at
+
 H, W, F = 240, 320, 230.0
 K = np.array([[F, 0.0, W / 2], [0.0, F, H / 2], [0.0, 0.0, 1.0]])
 CEILING_M = 2.7
@@ -15,13 +17,9 @@ COLOURS = {"floor": (110, 90, 70), "ceiling": (235, 235, 235), "wall": (190, 170
 
 def _pose(x: float, yaw_deg: float) -> np.ndarray:
     """Camera at (x, 0, 1.5) looking level along +y turned by yaw_deg about z (OpenCV axes)."""
+    eye = np.array([x, 0.0, 1.5])
     a = np.radians(yaw_deg)
-    fwd = np.array([np.sin(a), np.cos(a), 0.0])
-    right = np.array([np.cos(a), -np.sin(a), 0.0])
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, [0.0, 0.0, -1.0], fwd], 1)
-    pose[:3, 3] = [x, 0.0, 1.5]
-    return pose
+    return look_at(eye, eye + np.array([np.sin(a), np.cos(a), 0.0]))
 
 
 def _room(far_wall_m: float):
