@@ -104,8 +104,7 @@ def test_a_measured_far_wall_adds_nothing():
 
 
 def test_no_wall_behind_a_window_in_a_measured_wall():
-    """A dark window without depth in the measured far wall at 4.5 m: its frame's edges are no wall
-    behind it (the rays through it are stopped by the known wall around it)."""
+    """A large dark window without depth in the measured far wall at 4.5 m: no wall is added behind it."""
     fragment, colours, depths, poses = _fragment(4.5, window=True)
     planes, found = _far_walls(fragment, colours, depths, poses)
     assert found == [] and len(planes) == len(fragment)
