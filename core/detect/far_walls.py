@@ -42,6 +42,7 @@ import numpy as np
 
 from ..config import EdgeRefineConfig, FarWallConfig, PhotoRefineConfig
 from ..geometry.mvs_ceiling import nan_median
+from ..track.voxel_grid import pack, voxel_coords
 from .edge_refine import _level_plane, _plateau_centre, prepare_colour_views
 from .photo_refine import _project, _sample, prepare_views, refine_plane
 from .planes import FragmentPlane
@@ -179,10 +180,7 @@ def _voxel_unique(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point per voxel_m cube (the first), float32."""
     if len(points) == 0:
         return points.astype(np.float32).reshape(0, 3)
-    cell = np.floor(points / voxel_m).astype(np.int64)
-    cell -= cell.min(0)
-    key = (cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]) * (int(cell[:, 2].max()) + 1) + cell[:, 2]
-    _, first = np.unique(key, return_index=True)
+    _, first = np.unique(pack(voxel_coords(points, voxel_m)), return_index=True)
     return points[np.sort(first)].astype(np.float32)
 
 
