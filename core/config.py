@@ -178,6 +178,10 @@ class FarWallConfig:
     #: reach_share times the sensor's reach (the 99th percentile of the measured depths) away
     reach_share: float = 0.8
     min_points: int = 100
+    #: the wall's extent along itself is that of the measured points (1st-99th percentile): its top edge is
+    #: searched along a line line_slack_m longer at either end, its support reaches support_slack_m beyond
+    line_slack_m: float = 0.1
+    support_slack_m: float = 0.0
     #: a textured wall found so moves within +-photo_search_m to where the keyframes agree best
     #: (core/detect/photo_refine.py; 0 = keep the top edge's offset), when the cost drops by photo_min_gain
     #: and photo_min_agreement of its points prefer the move: looser than for the mvs backend's planes,
@@ -185,6 +189,12 @@ class FarWallConfig:
     photo_search_m: float = 0.2
     photo_min_gain: float = 0.005
     photo_min_agreement: float = 0.55
+    #: later depth maps overrule that support (core/track/free_space.py): a support point goes where at
+    #: least overrule_min_views depth maps, and more than see it on a surface, measure beyond it by more
+    #: than overrule_margin_m + overrule_rel_tol times its depth (a window recess, a doorway)
+    overrule_margin_m: float = 0.05
+    overrule_rel_tol: float = 0.02
+    overrule_min_views: int = 2
 
 
 @dataclass

@@ -541,6 +541,27 @@ class Reconstructor:
                         "edge (contrast %.0f, %d points)", index, wall["distance_m"], wall["contrast"], wall["points"])
         return planes
 
+    def _overrule_inferred(self, views: list[DepthView]) -> tuple[list[int], list[int]]:
+        """Drop the map's support that far walls inferred along depthless rays where this fragment's
+        depth maps see through it (core.track.free_space). Returns (ids changed, ids removed)."""
+        from .track.free_space import seen_through
+
+        drop = getattr(self.plane_map, "drop_seen_through", None)    # a caller's own map may not have it
+        if drop is None:
+            return [], []
+        fw = self.config.far_walls
+        centres = np.stack([v.pose_c2w[:3, 3] for v in views])
+        reach = max(float(np.nan_to_num(v.depth_m).max()) for v in views)
+        if not reach > 0:
+            return [], []
+
+        def test(points_m: np.ndarray) -> np.ndarray:
+            return seen_through(points_m, [v.depth_m for v in views], [v.K for v in views],
+                                [v.pose_c2w for v in views], fw.overrule_margin_m, fw.overrule_rel_tol,
+                                fw.overrule_min_views)
+
+        return drop(test, (centres.min(0) - reach, centres.max(0) + reach))
+
     def _process_fragment(self, frames: list[Frame], frame_indices: list[int], load_ms: float,
                           detector: Callable) -> FragmentUpdate:
         cfg = self.config
@@ -608,6 +629,13 @@ class Reconstructor:
                 changes = self.plane_map.integrate(fragment_planes, index)
                 timings["track"] = 1000.0 * (time.perf_counter() - t0)
                 added, updated, removed = _ids(changes, "added"), _ids(changes, "updated"), _ids(changes, "removed")
+            if self.backend == "depth" and views:
+                t0 = time.perf_counter()
+                changed, dropped = self._overrule_inferred(views)
+                timings["track"] += 1000.0 * (time.perf_counter() - t0)
+                updated = sorted((set(updated) | (set(changed) - set(added))) - set(dropped))
+                removed = sorted(set(removed) | (set(dropped) - set(added)))
+                added = [i for i in added if i not in dropped]
 
         for s in STAGES:
             self.stage_ms[s] += timings[s]

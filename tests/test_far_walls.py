@@ -2,9 +2,11 @@
 
 import numpy as np
 
-from planarrecon_blender.core.config import FarWallConfig
+from planarrecon_blender.core.config import FarWallConfig, TrackConfig
 from planarrecon_blender.core.detect.far_walls import DepthRays, _ray_counts, find_far_walls
 from planarrecon_blender.core.detect.planes import FragmentPlane
+from planarrecon_blender.core.track.free_space import seen_through
+from planarrecon_blender.core.track.plane_map import PlaneMap
 
 from .scenes import look_at
 
@@ -30,9 +32,10 @@ def _room(far_wall_m: float):
             (np.array([0.0, 1.0, 0.0]), 2.0, "wall"), (np.array([0.0, -1.0, 0.0]), far_wall_m, "far")]
 
 
-def _render(pose: np.ndarray, far_wall_m: float, window: bool):
+def _render(pose: np.ndarray, far_wall_m: float, window: bool, recess_m: float = 0.0):
     """(rgb (H, W, 3) uint8, depth (H, W) metres with nothing beyond RANGE_M, plane index per pixel).
-    ``window``: a dark window in the far wall (x in [-2, 2], z in [0.9, 2.4]) that returns no depth."""
+    ``window``: a dark window in the far wall (x in [-2, 2], z in [0.9, 2.4]) that returns no depth, or
+    with ``recess_m`` > 0 a recess that deep (its back measured, its sides left out)."""
     v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
     rays_c = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
     rays_w = (pose[:3, :3] @ rays_c).T
@@ -52,7 +55,8 @@ def _render(pose: np.ndarray, far_wall_m: float, window: bool):
     if window:
         hole = (which == 5) & (np.abs(points[:, 0]) < 2.0) & (points[:, 2] > 0.9) & (points[:, 2] < 2.4)
         rgb[hole] = COLOURS["window"]
-        depth[hole] = 0.0
+        back = (far_wall_m + recess_m - c[1]) / rays_w[:, 1]
+        depth[hole] = np.where(back[hole] <= RANGE_M, back[hole], 0.0) if recess_m > 0 else 0.0
     return rgb.reshape(H, W, 3), depth.reshape(H, W).astype(np.float32), which, points
 
 
@@ -89,6 +93,7 @@ def test_a_wall_beyond_the_depth_range_is_found_by_its_top_edge():
     assert float(wall.normal @ [0.0, -1.0, 0.0]) > 0.99
     assert abs(float(wall.offset) - 6.5) < 0.15, wall.offset
     assert np.all(np.abs(wall.points[:, 1] - wall.offset) < 1e-3)
+    assert wall.inferred is not None and wall.inferred.all()         # no depth measured any of it
     assert wall.points[:, 2].min() < 0.5 and wall.points[:, 2].max() > CEILING_M - 0.5
     floor_before = next(p for p in fragment if p.normal[2] > 0.9)
     floor_after = next(p for p in planes if p.normal[2] > 0.9)
@@ -125,3 +130,34 @@ def test_ray_counts_of_one_ray_per_kind():
     assert on_wall.tolist() == [0, 0, 0]
     # the 2 m ray on a parallel wall: candidates at 3 and 5 m stand behind it
     assert behind.tolist() == [0, 1, 1]
+
+
+def test_depth_that_later_sees_through_the_far_wall_removes_that_support():
+    """The wall at 6.5 m is found from afar (its support: every depthless ray that meets it, across a
+    window recess the colour images do not show). Cameras 3.5 m from it then measure the recess 30 cm
+    behind the wall (x in [-2, 2], z in [0.9, 2.4]): the wall's support there goes, the rest stays."""
+    fragment, colours, depths, poses = _fragment(6.5)
+    planes, found = _far_walls(fragment, colours, depths, poses)
+    assert len(found) == 1, found
+    plane_map = PlaneMap(0.04, TrackConfig())
+    plane_map.integrate(planes, 0)
+    wall_id = next(p.id for p in plane_map.planes() if float(p.normal @ [0.0, -1.0, 0.0]) > 0.99)
+
+    def in_window(pts: np.ndarray, inset_m: float) -> np.ndarray:
+        return (np.abs(pts[:, 0]) < 2.0 - inset_m) & (pts[:, 2] > 0.9 + inset_m) & (pts[:, 2] < 2.4 - inset_m)
+
+    before = plane_map.plane(wall_id).points
+    assert in_window(before, 0.1).sum() > 100
+    near_poses = [look_at(np.array([x, 3.0, 1.5]), np.array([x, 4.0, 1.5])) for x in (-1.0, -0.5, 0.0, 0.5, 1.0)]
+    near_depths = [_render(pose, 6.5, True, recess_m=0.3)[1] for pose in near_poses]
+    cfg = FarWallConfig()
+    changed, removed = plane_map.drop_seen_through(
+        lambda pts: seen_through(pts, near_depths, [K] * len(near_poses), near_poses, cfg.overrule_margin_m,
+                                 cfg.overrule_rel_tol, cfg.overrule_min_views))
+    assert wall_id in changed and removed == []
+    after = plane_map.plane(wall_id).points
+    assert in_window(after, 0.1).sum() == 0
+    outside = ~in_window(before, -0.1)
+    assert (~in_window(after, -0.1)).sum() == outside.sum()
+    # the freed voxels belong to no plane any more
+    assert (plane_map.owner_of(before[in_window(before, 0.1)]) == 0).all()

@@ -405,3 +405,46 @@ def test_horizontal_planes_nearly_parallel_to_the_floor_are_made_level():
     planes = sorted(pm.planes(), key=lambda p: float(np.mean(p.points @ (turn @ up))))
     assert abs(angle_deg(planes[0].normal, up) - 3.0) < 0.1
     assert angle_deg(planes[1].normal, planes[0].normal) < 1e-6 and angle_deg(-planes[2].normal, planes[0].normal) < 1e-6
+
+
+def test_measured_points_replace_inferred_ones_and_only_inferred_support_can_be_seen_through():
+    """A wall whose support was inferred along depthless rays (core.detect.far_walls), 2 cm off; a later
+    fragment measures its left half 1 cm nearer (in the same voxels). Those voxels take the measured points (not an average with the
+    inferred ones) and no seen-through test can remove them; the inferred right half can go, and a plane
+    whose whole support goes is removed."""
+    rng = np.random.default_rng(5)
+    inferred_pts = _wall_patch(0.0, 2.0, 0.0, 2.0, 3.02, rng)
+    measured_pts = _wall_patch(0.0, 1.0, 0.0, 2.0, 3.01, rng)
+    n = np.array([0.0, -1.0, 0.0])
+    plane_map = PlaneMap(VOXEL, TrackConfig())
+    plane_map.integrate([FragmentPlane(n, 3.02, inferred_pts.astype(np.float32), len(inferred_pts),
+                                       inferred=np.ones(len(inferred_pts), bool))], 0)
+    plane_map.integrate([FragmentPlane(n, 3.01, measured_pts.astype(np.float32), len(measured_pts))], 1)
+    (wall,) = plane_map.planes()
+    left = wall.points[:, 0] < 1.0 - VOXEL
+    assert left.sum() > 100
+    # the measured half's voxels hold the measured points only: mean y within 3 mm of 3.01
+    before = plane_map._records[wall.id]
+    pts_left = before.points[before.points[:, 0] < 1.0 - VOXEL]
+    assert abs(float(pts_left[:, 1].mean()) - 3.01) < 0.003
+    tested = []
+
+    def everything(pts):
+        tested.append(pts)
+        return np.ones(len(pts), bool)
+
+    changed, removed = plane_map.drop_seen_through(everything)
+    assert changed == [wall.id] and removed == []
+    p_tested = np.concatenate(tested)          # only inferred voxels: not the left half's (its noisy rim aside)
+    interior = (p_tested[:, 0] > VOXEL) & (p_tested[:, 0] < 1.0 - VOXEL) & (p_tested[:, 2] > VOXEL) \
+        & (p_tested[:, 2] < 2.0 - VOXEL)
+    assert p_tested[:, 0].max() > 1.5 and not interior.any()
+    after = plane_map.plane(wall.id).points
+    assert after[:, 0].max() < 1.0 + VOXEL and len(after) >= left.sum()
+    # a wall with nothing but inferred support goes entirely
+    other = _wall_patch(5.0, 7.0, 0.0, 2.0, 3.0, rng)
+    plane_map.integrate([FragmentPlane(n, 3.0, other.astype(np.float32), len(other),
+                                       inferred=np.ones(len(other), bool))], 2)
+    new_id = max(p.id for p in plane_map.planes())
+    changed, removed = plane_map.drop_seen_through(everything)
+    assert removed == [new_id] and new_id not in {p.id for p in plane_map.planes()}

@@ -24,10 +24,12 @@ cameras):
    (the top edge of a window without depth in a wall has no foot); a known wall there (of the
    fragment or the map, within ``known_wall_m``) is that wall seen beyond the reach: nothing is added;
 3. the accepted wall gets the rays of the depthless pixels that meet it between floor and ceiling
-   (within the room's extent along it, not through a known wall) as support points; a textured wall
-   then moves to where the keyframes' patches of it agree best (core.detect.photo_refine, within
-   ``photo_search_m``); and the floor and ceiling planes get the depthless rays that meet them in
-   front of it, so they reach the wall.
+   (within the measured room's extent along it, not through a known wall) as support points; a
+   textured wall then moves to where the keyframes' patches of it agree best (core.detect.photo_refine,
+   within ``photo_search_m``); and the floor and ceiling planes get the depthless rays that meet them
+   in front of it, so they reach the wall. These points are flagged ``inferred``: the map lets later
+   measured points replace them and later depth maps that see through them remove them
+   (core.track.free_space).
 
 Units: metres; planes ``normal . x + offset = 0`` in the z-up world with the normal on the cameras'
 side; poses camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at
@@ -376,22 +378,24 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             continue
         if views is None:
             views = prepare_colour_views(colors, color_Ks, poses_c2w, config.max_width_px)
-        # the wall's extent along itself: that of the measured room (its side walls), a little wider
+        # the wall's extent along itself: that of the measured room (its side walls); the top edge is
+        # searched along a line a little longer
         along = np.cross(normal, [0.0, 0.0, 1.0])
-        t_lo, t_hi = np.percentile(measured @ along, [1.0, 99.0])
-        t_lo, t_hi = t_lo - 0.1, t_hi + 0.1
-        ts = np.arange(t_lo, t_hi, config.line_step_m)
+        room_lo, room_hi = np.percentile(measured @ along, [1.0, 99.0])
+        ts = np.arange(room_lo - config.line_slack_m, room_hi + config.line_slack_m, config.line_step_m)
         edge = _edge_search(views, depths, depth_Ks, u, ts, grid[consistent], floor_z, ceiling_z, config)
         if edge is None or _is_known(walls, normal, edge[0], config):
             continue                  # no clear edge, or a known wall seen beyond the sensor's reach
         s, peak, median = edge
         # support: depthless rays meeting the wall between floor and ceiling, within the room's extent
         hit = _hits(rays, ~valid, normal, s, config.reach_share * reach, walls)
+        t_lo, t_hi = room_lo - config.support_slack_m, room_hi + config.support_slack_m
         hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo) & (hit @ along <= t_hi)]
         support = _voxel_unique(hit, voxel_m)
         if len(support) < config.min_points:
             continue
-        wall = FragmentPlane(normal=normal, offset=s, points=support, support=int(len(support)))
+        wall = FragmentPlane(normal=normal, offset=s, points=support, support=int(len(support)),
+                             inferred=np.ones(len(support), bool))
         if config.photo_search_m > 0:
             # a textured wall's own pixels place it more exactly than its top edge (one pixel of that edge
             # is several centimetres at these distances); a uniform one keeps the edge's offset
@@ -414,7 +418,9 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
                         walls + [wall])
             pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
             if len(pts):
+                was = np.zeros(len(level.points), bool) if level.inferred is None else level.inferred
                 planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
-                                    support=int(level.support + len(pts)))
+                                    support=int(level.support + len(pts)),
+                                    inferred=np.concatenate([was, np.ones(len(pts), bool)]))
                 floor, ceiling = (planes[i], ceiling) if level is floor else (floor, planes[i])
     return planes, found

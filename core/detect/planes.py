@@ -48,12 +48,15 @@ class FragmentPlane:
     offset:  metres.
     points:  (N, 3) float32 world points of the plane (inliers, not projected).
     support: number of voxels of the plane.
+    inferred: (N,) bool or None: the points placed on the plane along rays that measured no depth
+             (core.detect.far_walls) rather than measured; None: every point was measured.
     """
 
     normal: np.ndarray
     offset: float
     points: np.ndarray
     support: int
+    inferred: np.ndarray | None = None
 
 
 def _check_inputs(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_size_m: float):

@@ -22,7 +22,9 @@ class FragmentVoxels:
     planes goes to the one whose plane its point lies closer to.
 
     coords (V, 3) int64, keys (V,) int64, points (V, 3) float64 metres, plane (V,) int64 index of the
-    fragment plane, counts (V,) input points averaged into the voxel.
+    fragment plane, counts (V,) input points averaged into the voxel, measured (V,) bool: some of them
+    were measured (the others were inferred along depthless rays, and a measured point in the voxel
+    outweighs them: only the measured ones are averaged).
     """
 
     coords: np.ndarray
@@ -30,17 +32,22 @@ class FragmentVoxels:
     points: np.ndarray
     plane: np.ndarray
     counts: np.ndarray
+    measured: np.ndarray
 
 
 def fragment_voxels(normals: np.ndarray, offsets: np.ndarray, points: list[np.ndarray],
-                    voxel_size_m: float) -> FragmentVoxels:
-    """Voxelise fragment planes. normals (P, 3), offsets (P,), points: P arrays (Ni, 3) world metres."""
+                    voxel_size_m: float, inferred: list[np.ndarray | None] | None = None) -> FragmentVoxels:
+    """Voxelise fragment planes. normals (P, 3), offsets (P,), points: P arrays (Ni, 3) world metres;
+    inferred: per plane None or (Ni,) bool, the points that no depth measured (None: all measured)."""
     sizes = np.array([len(p) for p in points], np.int64)
     if sizes.sum() == 0:
         e = np.zeros((0, 3))
         return FragmentVoxels(e.astype(np.int64), np.zeros(0, np.int64), e, np.zeros(0, np.int64),
-                              np.zeros(0))
+                              np.zeros(0), np.zeros(0, bool))
     pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in points])
+    inferred = inferred or [None] * len(points)
+    measured = np.concatenate([np.ones(n, bool) if f is None else ~np.asarray(f, bool).reshape(n)
+                               for n, f in zip(sizes.tolist(), inferred)])
     plane = np.repeat(np.arange(len(points)), sizes)
     keys = pack(voxel_coords(pts, voxel_size_m))
     # mean point per (voxel, plane); keys use all 63 bits, so group by sorting, not by a combined key
@@ -52,8 +59,10 @@ def fragment_voxels(normals: np.ndarray, offsets: np.ndarray, points: list[np.nd
     inv = np.empty(len(order), np.int64)
     inv[order] = group
     n_groups = int(group[-1]) + 1
-    cnt = np.bincount(inv, minlength=n_groups).astype(float)
-    mean = np.stack([np.bincount(inv, weights=pts[:, c], minlength=n_groups) for c in range(3)], 1) / cnt[:, None]
+    n_measured = np.bincount(inv, weights=measured, minlength=n_groups)
+    w = np.where(measured | (n_measured[inv] == 0), 1.0, 0.0)     # inferred points count where none was measured
+    cnt = np.bincount(inv, weights=w, minlength=n_groups)
+    mean = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=n_groups) for c in range(3)], 1) / cnt[:, None]
     vkey, vplane = ks[start], ps[start]
     dist = np.abs(np.einsum("vc,vc->v", normals[vplane], mean) + offsets[vplane])
     # per voxel keep the plane with the smallest distance
@@ -62,7 +71,8 @@ def fragment_voxels(normals: np.ndarray, offsets: np.ndarray, points: list[np.nd
     first[1:] = vkey[order][1:] != vkey[order][:-1]
     keep = order[first]
     keep = keep[np.argsort(vkey[keep], kind="stable")]
-    return FragmentVoxels(unpack(vkey[keep]), vkey[keep], mean[keep], vplane[keep], cnt[keep].astype(float))
+    return FragmentVoxels(unpack(vkey[keep]), vkey[keep], mean[keep], vplane[keep], cnt[keep].astype(float),
+                          n_measured[keep] > 0)
 
 
 @dataclass

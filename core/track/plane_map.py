@@ -26,6 +26,7 @@ Planes are ``normal . x + offset = 0``, unit normals, metres, world frame (z up)
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,7 +59,8 @@ class MapUpdate:
 
 @dataclass
 class _Record:
-    """A map plane and its support: sorted voxel keys, one fused point per voxel, observation counts."""
+    """A map plane and its support: sorted voxel keys, one fused point per voxel, observation counts,
+    and whether some depth measured the voxel's point (False: inferred along depthless rays only)."""
 
     id: int
     normal: np.ndarray
@@ -66,8 +68,15 @@ class _Record:
     keys: np.ndarray
     points: np.ndarray
     counts: np.ndarray
+    measured: np.ndarray
     fragments_seen: list[int]
     cache: Plane | None = None
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the support voxels where mask (K,) bool is True."""
+        self.keys, self.points, self.counts, self.measured = \
+            self.keys[mask], self.points[mask], self.counts[mask], self.measured[mask]
+        self.cache = None
 
 
 def fit_plane(points: np.ndarray, weights: np.ndarray, reference_normal: np.ndarray, huber_scale_m: float,
@@ -109,6 +118,8 @@ class PlaneMap:
         self._lock = threading.RLock()
         #: what horizontal planes are levelled to while a fragment is fused (``_level_reference``)
         self._level: tuple[int | None, np.ndarray] | None = None
+        #: ids of the planes that have (or had) support voxels no depth measured
+        self._with_inferred: set[int] = set()
         #: None: the geometric rule (gates + Hungarian); else an object with ``assign(MatchInputs)``
         #: (core.track.learned.LearnedMatcher)
         self.matcher = None
@@ -178,22 +189,25 @@ class PlaneMap:
     def _integrate(self, fragment_planes: list, fragment_index: int) -> MapUpdate:
         cfg = self.config
         # usable fragment planes (finite parameters, some finite points), with their index in the input
-        orig_index, fps, f_points = [], [], []
+        orig_index, fps, f_points, f_inferred = [], [], [], []
         for k, p in enumerate(fragment_planes):
             n = np.asarray(p.normal, np.float64).reshape(3)
             pts = np.asarray(p.points, np.float64).reshape(-1, 3)
-            pts = pts[np.isfinite(pts).all(1)]
+            finite = np.isfinite(pts).all(1)
+            pts = pts[finite]
             if len(pts) and np.isfinite(n).all() and np.linalg.norm(n) > 0 and np.isfinite(p.offset):
                 orig_index.append(k)
                 fps.append(p)
                 f_points.append(pts)
+                flags = getattr(p, "inferred", None)
+                f_inferred.append(None if flags is None else np.asarray(flags, bool).reshape(-1)[finite])
         if not fps:
             return MapUpdate([], [], [])
         f_normals = np.stack([np.asarray(p.normal, np.float64).reshape(3) for p in fps])
         scale = np.linalg.norm(f_normals, axis=1)
         f_normals /= scale[:, None]
         f_offsets = np.array([float(p.offset) for p in fps]) / scale
-        fv = fragment_voxels(f_normals, f_offsets, f_points, self.voxel_size_m)
+        fv = fragment_voxels(f_normals, f_offsets, f_points, self.voxel_size_m, f_inferred)
         f_voxels = np.bincount(fv.plane, minlength=len(fps))
 
         # ---- matching against the map planes found around the fragment's voxels
@@ -225,7 +239,7 @@ class PlaneMap:
             sel = by_plane[starts[i]:starts[i + 1]]
             if len(sel) == 0:
                 continue
-            coords, keys, pts = fv.coords[sel], fv.keys[sel], fv.points[sel]
+            coords, keys, pts, measured = fv.coords[sel], fv.keys[sel], fv.points[sel], fv.measured[sel]
             tid = int(target[i])
             n_t, d_t = (self._records[tid].normal, self._records[tid].offset) if tid else (f_normals[i], f_offsets[i])
             owners = self._grid.lookup(coords).astype(np.int64)
@@ -246,14 +260,16 @@ class PlaneMap:
                 tid = self._next_id
                 self._next_id += 1
                 self._records[tid] = _Record(tid, f_normals[i].copy(), float(f_offsets[i]), np.zeros(0, np.int64),
-                                             np.zeros((0, 3)), np.zeros(0), [])
+                                             np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), [])
                 created.add(tid)
             stolen = take & (owners != 0) & (owners != tid)
             for oid in np.unique(owners[stolen]).tolist():
                 self._remove_voxels(self._records[oid], keys[stolen & (owners == oid)])
                 touched.add(oid)
             rec = self._records[tid]
-            self._add_observations(rec, keys[take], pts[take])
+            self._add_observations(rec, keys[take], pts[take], measured[take])
+            if not measured[take].all():
+                self._with_inferred.add(tid)
             if fragment_index not in rec.fragments_seen:
                 rec.fragments_seen = sorted(rec.fragments_seen + [fragment_index])
             self._grid.assign(coords[take], tid)
@@ -313,29 +329,74 @@ class PlaneMap:
             inp.c_points = [r.points.copy() for r in recs]
         return inp
 
+    def drop_seen_through(self, is_seen_through: Callable[[np.ndarray], np.ndarray],
+                          box_m: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[list[int], list[int]]:
+        """Remove the support voxels that no depth measured (inferred along depthless rays) and that
+        ``is_seen_through(points (K, 3)) -> (K,) bool`` says later depth maps saw through
+        (core.track.free_space). Only the points inside ``box_m`` (world (lo, hi), metres) are tested.
+        A plane left with fewer than ``min_new_plane_voxels`` voxels goes. Returns (ids of the planes
+        changed, ids of the planes removed)."""
+        changed, removed = [], []
+        with self._lock:
+            for pid in sorted(self._with_inferred):
+                rec = self._records.get(pid)
+                test = None if rec is None else ~rec.measured
+                if test is None or not test.any():
+                    self._with_inferred.discard(pid)
+                    continue
+                if box_m is not None:
+                    test &= ((rec.points >= box_m[0]) & (rec.points <= box_m[1])).all(1)
+                idx = np.flatnonzero(test)
+                if len(idx) == 0:
+                    continue
+                drop = idx[np.asarray(is_seen_through(rec.points[idx]), bool)]
+                if len(drop) == 0:
+                    continue
+                keep = np.ones(len(rec.keys), bool)
+                keep[drop] = False
+                self._grid.assign(unpack(rec.keys[drop]), 0)
+                rec.keep(keep)
+                if len(rec.keys) < self.config.min_new_plane_voxels:
+                    self._grid.assign(unpack(rec.keys), 0)
+                    del self._records[pid]
+                    self._with_inferred.discard(pid)
+                    removed.append(pid)
+                else:
+                    self._refit(pid)
+                    changed.append(pid)
+        return changed, removed
+
     # ------------------------------------------------------------------ support bookkeeping
-    def _add_observations(self, rec: _Record, keys: np.ndarray, pts: np.ndarray) -> None:
-        """Average new points into the voxels the record already has; append the others."""
+    def _add_observations(self, rec: _Record, keys: np.ndarray, pts: np.ndarray, measured: np.ndarray) -> None:
+        """Average new points into the voxels the record already has; append the others. A measured
+        point replaces an inferred one (core.detect.far_walls), and an inferred one leaves a measured
+        voxel as it is."""
         pos = np.searchsorted(rec.keys, keys)
         pos_c = np.minimum(pos, max(len(rec.keys) - 1, 0))
         found = (pos < len(rec.keys)) & (rec.keys[pos_c] == keys) if len(rec.keys) else np.zeros(len(keys), bool)
         if found.any():
-            j = pos_c[found]
+            j, new_pts, new_measured = pos_c[found], pts[found], measured[found]
+            old_measured = rec.measured[j]
+            average = old_measured == new_measured
             c = rec.counts[j]
-            rec.points[j] = (rec.points[j] * c[:, None] + pts[found]) / (c + 1.0)[:, None]
-            rec.counts[j] = c + 1.0
+            rec.points[j[average]] = (rec.points[j[average]] * c[average, None] + new_pts[average]) \
+                / (c[average] + 1.0)[:, None]
+            rec.counts[j[average]] = c[average] + 1.0
+            replace = new_measured & ~old_measured
+            rec.points[j[replace]] = new_pts[replace]
+            rec.counts[j[replace]] = 1.0
+            rec.measured[j[replace]] = True
         if (~found).any():
             k = np.concatenate([rec.keys, keys[~found]])
             order = np.argsort(k, kind="stable")
             rec.keys = k[order]
             rec.points = np.concatenate([rec.points, pts[~found]])[order]
             rec.counts = np.concatenate([rec.counts, np.ones(int((~found).sum()))])[order]
+            rec.measured = np.concatenate([rec.measured, measured[~found]])[order]
         rec.cache = None
 
     def _remove_voxels(self, rec: _Record, keys: np.ndarray) -> None:
-        keep = ~np.isin(rec.keys, keys)
-        rec.keys, rec.points, rec.counts = rec.keys[keep], rec.points[keep], rec.counts[keep]
-        rec.cache = None
+        rec.keep(~np.isin(rec.keys, keys))
 
     def _level_reference(self) -> tuple[int | None, np.ndarray] | None:
         """What horizontal planes are levelled to: (None, +z) when the main floor (the up-facing map plane,
@@ -374,7 +435,7 @@ class PlaneMap:
         far = np.abs(rec.points @ n + d) > cfg.max_support_distance_m
         if far.any() and (~far).sum() >= 3:
             self._grid.assign(unpack(rec.keys[far]), 0)
-            rec.keys, rec.points, rec.counts = rec.keys[~far], rec.points[~far], rec.counts[~far]
+            rec.keep(~far)
         rec.normal, rec.offset = n, d
         rec.cache = None
 
@@ -564,6 +625,9 @@ class PlaneMap:
         survivor.keys = k[order]
         survivor.points = np.concatenate([survivor.points, absorbed.points])[order]
         survivor.counts = np.concatenate([survivor.counts, absorbed.counts])[order]
+        survivor.measured = np.concatenate([survivor.measured, absorbed.measured])[order]
+        if absorbed.id in self._with_inferred:
+            self._with_inferred.add(survivor.id)
         survivor.fragments_seen = sorted(set(survivor.fragments_seen) | set(absorbed.fragments_seen))
         self._grid.assign(unpack(absorbed.keys), survivor.id)
         del self._records[absorbed.id]
