@@ -168,7 +168,7 @@ class FarWallConfig:
     #: max_wall_colour_diff) in at least min_same_share of the views
     wall_below_m: float = 0.15
     #: a wall found within known_wall_m of a known parallel wall (of the fragment or the map) is that wall,
-    #: seen beyond the sensor's reach: nothing is added
+    #: seen beyond the sensor's reach (see known_reach_share)
     known_wall_m: float = 0.3
     max_wall_colour_diff: float = 30.0
     min_same_share: float = 0.5
@@ -177,6 +177,10 @@ class FarWallConfig:
     #: support: depthless rays meeting the wall (or the floor and ceiling in front of it) at least
     #: reach_share times the sensor's reach (the 99th percentile of the measured depths) away
     reach_share: float = 0.8
+    #: a known wall (of the fragment or the map) whose top edge is found beyond the reach gets the
+    #: depthless rays that meet it at least known_reach_share times the reach away: farther than any
+    #: measured depth, so that a depthless patch of its measured part (a window) stays open
+    known_reach_share: float = 1.0
     min_points: int = 100
     #: the wall's extent along itself is that of the measured points (1st-99th percentile): its top edge is
     #: searched along a line line_slack_m longer at either end, its support reaches support_slack_m beyond

@@ -537,8 +537,9 @@ class Reconstructor:
                                        [v.K for v in views], [v.pose_c2w for v in views],
                                        float(self.config.voxel_size_m), self.config.far_walls, self.config.edge_refine)
         for wall in found:
-            logger.info("fragment %d: a wall %.2f m beyond the cameras, past the depth maps' range, from its top "
-                        "edge (contrast %.0f, %d points)", index, wall["distance_m"], wall["contrast"], wall["points"])
+            logger.info("fragment %d: %s %.2f m beyond the cameras, past the depth maps' range, from its top "
+                        "edge (contrast %.0f, %d points)", index, "a known wall extended" if wall["known"] else "a wall",
+                        wall["distance_m"], wall["contrast"], wall["points"])
         return planes
 
     def _overrule_inferred(self, views: list[DepthView]) -> tuple[list[int], list[int]]:

@@ -77,9 +77,9 @@ def _fragment(far_wall_m: float, window: bool = False):
     return fragment, colours, depths, poses
 
 
-def _far_walls(fragment, colours, depths, poses):
+def _far_walls(fragment, colours, depths, poses, map_planes=()):
     Ks = [K] * len(colours)
-    return find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig())
+    return find_far_walls(fragment, list(map_planes), colours, Ks, depths, Ks, poses, 0.04, FarWallConfig())
 
 
 def test_a_wall_beyond_the_depth_range_is_found_by_its_top_edge():
@@ -99,6 +99,24 @@ def test_a_wall_beyond_the_depth_range_is_found_by_its_top_edge():
     floor_after = next(p for p in planes if p.normal[2] > 0.9)
     assert floor_after.points[:, 1].max() > floor_before.points[:, 1].max() + 0.5
     assert floor_after.points[:, 1].max() <= wall.offset + 0.05
+
+
+def test_a_known_wall_beyond_the_depth_range_keeps_its_plane_and_gains_support():
+    """The far wall at 6.5 m is already in the map (a 2 m x 1.5 m patch placed at 6.45 m, as an earlier
+    fragment might have left it): this fragment's top edge finds that wall, which keeps its plane and
+    gains this fragment's depthless rays across its width, flagged inferred, on the plane through its
+    points."""
+    fragment, colours, depths, poses = _fragment(6.5)
+    xs, zs = np.meshgrid(np.arange(-1.0, 1.0, 0.05), np.arange(0.5, 2.0, 0.05))
+    patch = np.stack([xs.ravel(), np.full(xs.size, 6.45), zs.ravel()], 1).astype(np.float32)
+    known = FragmentPlane(normal=np.array([0.0, -1.0, 0.0]), offset=6.45, points=patch, support=len(patch))
+    planes, found = _far_walls(fragment, colours, depths, poses, [known])
+    assert len(found) == 1 and found[0]["known"], found
+    wall = planes[-1]
+    assert len(planes) == len(fragment) + 1
+    assert np.allclose(wall.normal, known.normal) and abs(wall.offset - known.offset) < 1e-6
+    assert np.all(np.abs(wall.points[:, 1] - 6.45) < 1e-3) and wall.inferred.all()
+    assert wall.points[:, 0].max() - wall.points[:, 0].min() > 4.0      # the room is 6 m wide
 
 
 def test_a_measured_far_wall_adds_nothing():

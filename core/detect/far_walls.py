@@ -22,8 +22,11 @@ cameras):
    the first clear step is the top edge, the later ones pictures and windows); where its foot (the
    line with the floor) is in view and unmeasured, it must show a step of ``min_foot_contrast`` too
    (the top edge of a window without depth in a wall has no foot); a known wall there (of the
-   fragment or the map, within ``known_wall_m``) is that wall seen beyond the reach: nothing is added;
-3. the accepted wall gets the rays of the depthless pixels that meet it between floor and ceiling
+   fragment or the map, within ``known_wall_m``) is that wall seen beyond the reach: it gains the
+   depthless rays that meet it farther than the reach (``known_reach_share``: a depthless patch of
+   its part within reach, such as a window, stays open), on the plane along the room's direction
+   through its points, and the floor and ceiling reach out to it as in step 3;
+3. a new wall gets the rays of the depthless pixels that meet it between floor and ceiling
    (within the measured room's extent along it, not through a known wall) as support points; a
    textured wall then moves to where the keyframes' patches of it agree best (core.detect.photo_refine,
    within ``photo_search_m``); and the floor and ceiling planes get the depthless rays that meet them
@@ -315,10 +318,16 @@ def _parallel_rays(rays: DepthRays, valid: np.ndarray, measured: np.ndarray, wal
     return on_parallel
 
 
-def _is_known(walls: list, normal: np.ndarray, s: float, config: FarWallConfig) -> bool:
-    """Whether a known wall facing ``normal``'s way stands within known_wall_m of normal . x + s = 0."""
-    return any(float(np.asarray(w.normal) @ normal) >= config.parallel_min_cos
-               and abs(float(w.offset) / float(np.asarray(w.normal) @ normal) - s) <= config.known_wall_m for w in walls)
+def _known_wall(walls: list, normal: np.ndarray, s: float, config: FarWallConfig):
+    """The known wall facing ``normal``'s way nearest to normal . x + s = 0, if within known_wall_m; else None."""
+    best, best_gap = None, config.known_wall_m
+    for w in walls:
+        cos = float(np.asarray(w.normal) @ normal)
+        if cos >= config.parallel_min_cos:
+            gap = abs(float(w.offset) / cos - s)
+            if gap <= best_gap:
+                best, best_gap = w, gap
+    return best
 
 
 def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, colors: list[np.ndarray],
@@ -384,14 +393,45 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
         room_lo, room_hi = np.percentile(measured @ along, [1.0, 99.0])
         ts = np.arange(room_lo - config.line_slack_m, room_hi + config.line_slack_m, config.line_step_m)
         edge = _edge_search(views, depths, depth_Ks, u, ts, grid[consistent], floor_z, ceiling_z, config)
-        if edge is None or _is_known(walls, normal, edge[0], config):
-            continue                  # no clear edge, or a known wall seen beyond the sensor's reach
+        if edge is None:
+            continue                  # no clear edge
         s, peak, median = edge
-        # support: depthless rays meeting the wall between floor and ceiling, within the room's extent
-        hit = _hits(rays, ~valid, normal, s, config.reach_share * reach, walls)
         t_lo, t_hi = room_lo - config.support_slack_m, room_hi + config.support_slack_m
-        hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo) & (hit @ along <= t_hi)]
-        support = _voxel_unique(hit, voxel_m)
+
+        def support_on(n_w: np.ndarray, d_w: float, min_depth_m: float) -> np.ndarray:
+            """Depthless rays meeting the wall n_w . x + d_w = 0 between floor and ceiling, within the
+            room's extent, not through another known wall: one point per voxel."""
+            hit = _hits(rays, ~valid, n_w, d_w, min_depth_m, walls)
+            hit = hit[(hit[:, 2] > floor_z) & (hit[:, 2] < ceiling_z) & (hit @ along >= t_lo) & (hit @ along <= t_hi)]
+            return _voxel_unique(hit, voxel_m)
+
+        known = _known_wall(walls, normal, s, config)
+        if known is not None:
+            # a known wall seen beyond the sensor's reach: the rays that meet it farther than any measured
+            # depth (not the depthless patches, such as a window, of the part within reach) extend it.
+            # They meet it along the room's direction, where its points lie (median): a small patch
+            # measured near the reach can be tilted by a degree or two, which would grow over metres
+            s = float(np.median(np.asarray(known.points, np.float64) @ u))
+            support = support_on(normal, s, config.known_reach_share * reach)
+            if len(support) < config.min_points:
+                continue
+            i = next((i for i, p in enumerate(planes) if p is known), None)
+            if i is None:            # the map's wall: the fragment has not measured it
+                wall = FragmentPlane(normal=normal, offset=s, points=support, support=int(len(support)),
+                                     inferred=np.ones(len(support), bool))
+                planes.append(wall)
+            else:
+                was = np.zeros(len(known.points), bool) if known.inferred is None else known.inferred
+                wall = planes[i] = replace(known, points=np.concatenate([np.asarray(known.points, np.float32), support]),
+                                           support=int(known.support + len(support)),
+                                           inferred=np.concatenate([was, np.ones(len(support), bool)]))
+                walls = [wall if w is known else w for w in walls]
+            found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
+                          "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": True})
+            floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, wall, walls, u, s, along,
+                                                    t_lo, t_hi, config.reach_share * reach, voxel_m)
+            continue
+        support = support_on(normal, s, config.reach_share * reach)
         if len(support) < config.min_points:
             continue
         wall = FragmentPlane(normal=normal, offset=s, points=support, support=int(len(support)),
@@ -407,20 +447,30 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             s = float(wall.offset)
         planes.append(wall)
         found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
-                      "contrast": peak, "median_contrast": median, "points": int(len(support))})
-        # the floor and the ceiling in front of the wall: their depthless rays up to it
-        for level in (floor, ceiling):
-            i = next((i for i, p in enumerate(planes) if p is level), None)
-            if i is None:            # the map's plane: the fragment did not see it
-                continue
-            n_l = np.asarray(level.normal, np.float64)
-            pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), config.reach_share * reach,
-                        walls + [wall])
-            pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
-            if len(pts):
-                was = np.zeros(len(level.points), bool) if level.inferred is None else level.inferred
-                planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
-                                    support=int(level.support + len(pts)),
-                                    inferred=np.concatenate([was, np.ones(len(pts), bool)]))
-                floor, ceiling = (planes[i], ceiling) if level is floor else (floor, planes[i])
+                      "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": False})
+        floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, wall, walls + [wall], u, s, along,
+                                                t_lo, t_hi, config.reach_share * reach, voxel_m)
     return planes, found
+
+
+def _extend_levels(planes: list, floor, ceiling, rays: DepthRays, valid: np.ndarray, wall, walls: list,
+                   u: np.ndarray, s: float, along: np.ndarray, t_lo: float, t_hi: float, min_depth_m: float,
+                   voxel_m: float):
+    """The floor and the ceiling in front of the wall u . X = s: their depthless rays (at least
+    min_depth_m deep, not through ``walls``) up to it, within [t_lo, t_hi] along it, flagged inferred.
+    Only the fragment's own floor and ceiling grow (not the map's). Returns (floor, ceiling, planes)."""
+    for level in (floor, ceiling):
+        i = next((i for i, p in enumerate(planes) if p is level), None)
+        if i is None:            # the map's plane: the fragment did not see it
+            continue
+        n_l = np.asarray(level.normal, np.float64)
+        pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), min_depth_m,
+                    walls if any(w is wall for w in walls) else walls + [wall])
+        pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
+        if len(pts):
+            was = np.zeros(len(level.points), bool) if level.inferred is None else level.inferred
+            planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
+                                support=int(level.support + len(pts)),
+                                inferred=np.concatenate([was, np.ones(len(pts), bool)]))
+            floor, ceiling = (planes[i], ceiling) if level is floor else (floor, planes[i])
+    return floor, ceiling, planes
