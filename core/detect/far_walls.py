@@ -428,8 +428,9 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
                 walls = [wall if w is known else w for w in walls]
             found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
                           "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": True})
-            floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, wall, walls, u, s, along,
-                                                    t_lo, t_hi, config.reach_share * reach, voxel_m)
+            floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, walls if i is not None
+                                                    else walls + [wall], u, s, along, t_lo, t_hi,
+                                                    config.reach_share * reach, voxel_m)
             continue
         support = support_on(normal, s, config.reach_share * reach)
         if len(support) < config.min_points:
@@ -448,24 +449,24 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
         planes.append(wall)
         found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
                       "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": False})
-        floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, wall, walls + [wall], u, s, along,
+        floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, walls + [wall], u, s, along,
                                                 t_lo, t_hi, config.reach_share * reach, voxel_m)
     return planes, found
 
 
-def _extend_levels(planes: list, floor, ceiling, rays: DepthRays, valid: np.ndarray, wall, walls: list,
+def _extend_levels(planes: list, floor, ceiling, rays: DepthRays, valid: np.ndarray, walls: list,
                    u: np.ndarray, s: float, along: np.ndarray, t_lo: float, t_hi: float, min_depth_m: float,
                    voxel_m: float):
     """The floor and the ceiling in front of the wall u . X = s: their depthless rays (at least
-    min_depth_m deep, not through ``walls``) up to it, within [t_lo, t_hi] along it, flagged inferred.
+    min_depth_m deep, not through ``walls``, which hold that wall) up to it, within [t_lo, t_hi] along
+    it, flagged inferred.
     Only the fragment's own floor and ceiling grow (not the map's). Returns (floor, ceiling, planes)."""
     for level in (floor, ceiling):
         i = next((i for i, p in enumerate(planes) if p is level), None)
         if i is None:            # the map's plane: the fragment did not see it
             continue
         n_l = np.asarray(level.normal, np.float64)
-        pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), min_depth_m,
-                    walls if any(w is wall for w in walls) else walls + [wall])
+        pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), min_depth_m, walls)
         pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
         if len(pts):
             was = np.zeros(len(level.points), bool) if level.inferred is None else level.inferred

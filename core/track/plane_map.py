@@ -20,6 +20,10 @@ and how often each voxel was observed. Per fragment (``integrate``):
    and pieces of the floor, the ceiling or a wall across short gaps (the floor and the ceiling across
    longer ones the cameras did not see through): ``_merge_across_gaps``.
 
+Support points placed along depthless rays (``FragmentPlane.inferred``, core.detect.far_walls) are
+flagged per voxel: a measured point replaces such a point instead of being averaged with it, and
+``drop_seen_through`` removes those that later depth maps see through (core.track.free_space).
+
 Planes are ``normal . x + offset = 0``, unit normals, metres, world frame (z up).
 """
 
