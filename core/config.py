@@ -186,6 +186,11 @@ class FarWallConfig:
     #: searched along a line line_slack_m longer at either end, its support reaches support_slack_m beyond
     line_slack_m: float = 0.1
     support_slack_m: float = 0.0
+    #: a new wall's support reaches farther along it where its top edge still shows (core/detect/far_walls.py
+    #: _edge_extent): up to edge_extent_m beyond the measured extent, where the step is at least
+    #: edge_extent_share of the wall's contrast (0 m: the measured extent only)
+    edge_extent_m: float = 3.0
+    edge_extent_share: float = 0.5
     #: a textured wall found so moves within +-photo_search_m to where the keyframes agree best
     #: (core/detect/photo_refine.py; 0 = keep the top edge's offset), when the cost drops by photo_min_gain
     #: and photo_min_agreement of its points prefer the move: looser than for the mvs backend's planes,

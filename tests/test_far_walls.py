@@ -3,7 +3,8 @@
 import numpy as np
 
 from planarrecon_blender.core.config import FarWallConfig, TrackConfig
-from planarrecon_blender.core.detect.far_walls import DepthRays, _ray_counts, find_far_walls
+from planarrecon_blender.core.detect.edge_refine import prepare_colour_views
+from planarrecon_blender.core.detect.far_walls import DepthRays, _edge_extent, _ray_counts, find_far_walls
 from planarrecon_blender.core.detect.planes import FragmentPlane
 from planarrecon_blender.core.track.free_space import seen_through
 from planarrecon_blender.core.track.plane_map import PlaneMap
@@ -179,3 +180,20 @@ def test_depth_that_later_sees_through_the_far_wall_removes_that_support():
     assert (~in_window(after, -0.1)).sum() == outside.sum()
     # the freed voxels belong to no plane any more
     assert (plane_map.owner_of(before[in_window(before, 0.1)]) == 0).all()
+
+
+def test_the_support_reaches_as_far_as_the_top_edge_shows_unless_a_side_wall_stands_there():
+    """The far wall at 6.5 m runs from x = -3 to 3 (the side walls). Given a measured extent of only
+    [-1, 1] m along it and no side wall, its top edge widens that to the corners (within 30 cm: it
+    runs 25 cm past them here, where the line still falls near the side walls' own top edges in the
+    images); with the side wall x = -3 known and the extent's end 10 cm from it, that end stays."""
+    fragment, colours, depths, poses = _fragment(6.5)
+    views = prepare_colour_views(colours, [K] * len(colours), poses, 640)
+    u = np.array([0.0, 1.0, 0.0])          # the wall's normal is -u; along it t = -x
+    cfg = FarWallConfig()
+    lo, hi = _edge_extent(views, depths, [K] * len(depths), u, 6.5, CEILING_M, -1.0, 1.0, 60.0, [], cfg)
+    assert abs(lo + 3.0) < 0.3 and abs(hi - 3.0) < 0.3, (lo, hi)
+    side = FragmentPlane(normal=np.array([1.0, 0.0, 0.0]), offset=3.0, points=np.zeros((0, 3), np.float32),
+                         support=0)       # x = -3, that is t = 3
+    lo, hi = _edge_extent(views, depths, [K] * len(depths), u, 6.5, CEILING_M, -1.0, 2.9, 60.0, [side], cfg)
+    assert hi == 2.9 and abs(lo + 3.0) < 0.3, (lo, hi)

@@ -27,7 +27,8 @@ cameras):
    its part within reach, such as a window, stays open), on the plane along the room's direction
    through its points, and the floor and ceiling reach out to it as in step 3;
 3. a new wall gets the rays of the depthless pixels that meet it between floor and ceiling
-   (within the measured room's extent along it, not through a known wall) as support points; a
+   (within the measured room's extent along it, widened as far as its top edge still shows where no
+   known side wall ends it: ``_edge_extent``; not through a known wall) as support points; a
    textured wall then moves to where the keyframes' patches of it agree best (core.detect.photo_refine,
    within ``photo_search_m``); and the floor and ceiling planes get the depthless rays that meet them
    in front of it, so they reach the wall. These points are flagged ``inferred``: the map lets later
@@ -216,7 +217,7 @@ def _level_depth(views_K: np.ndarray, c2w: np.ndarray, uv: np.ndarray, height_m:
 
 def _edge_contrast(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndarray], u: np.ndarray,
                    ts: np.ndarray, s_grid: np.ndarray, level_z: float, wall_up: float,
-                   config: FarWallConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   config: FarWallConfig, per_point: bool = False):
     """Per candidate wall u . X = s (s_grid (J,)): the colour step across its line with a level plane at
     level_z (the ceiling: wall_up = -1, the wall lies below the line; the floor: +1) in the keyframes:
     the sum over RGB of the median over the line's points (every ``ts`` metres along the wall) of the
@@ -225,7 +226,8 @@ def _edge_contrast(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndar
     lies beyond the sensor's reach) and the level side none either or the level plane's (nothing
     nearer, such as a known wall around a window, stands in front). Also returned: the share of those
     views where the wall next to the edge has the colour of the wall ``wall_below_m`` farther from it,
-    and how many views count at each candidate."""
+    and how many views count at each candidate. With ``per_point``: only the step at each point of
+    the line, the median over the views where it counts (J, T) (NaN where none)."""
     along = np.cross(-u, [0.0, 0.0, 1.0])
     z_axis = np.array([0.0, 0.0, 1.0])
     line = (s_grid[:, None, None] * u + ts[None, :, None] * along + level_z * z_axis).reshape(-1, 3)   # (J*T, 3)
@@ -249,6 +251,9 @@ def _edge_contrast(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndar
         ok &= vals[0][1]
     step = np.where(ok[..., None], np.abs(rgb[0] - rgb[1]), np.nan).reshape(len(g.images), J, T_n, 3)
     same = np.where(ok[..., None], np.abs(rgb[0] - rgb[2]), np.nan).reshape(len(g.images), J, T_n, 3)
+    if per_point:
+        with np.errstate(all="ignore"):
+            return nan_median(step.sum(-1), axis=0)                                      # (J, T)
     counted = ok.reshape(len(g.images), J, T_n).sum(-1) >= config.min_samples                # (V, J)
     with np.errstate(all="ignore"):
         step_v = np.nan_to_num(nan_median(step, axis=2).sum(-1))
@@ -257,6 +262,41 @@ def _edge_contrast(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndar
     contrast = np.where(counted, step_v, 0.0).sum(0) / n_views
     same_share = (counted & (same_v <= config.max_wall_colour_diff)).sum(0) / n_views
     return contrast, same_share, counted.sum(0)
+
+
+def _edge_extent(views: list, depths: list[np.ndarray], depth_Ks: list[np.ndarray], u: np.ndarray, s: float,
+                 ceiling_z: float, t_lo: float, t_hi: float, contrast: float, walls: list, config: FarWallConfig
+                 ) -> tuple[float, float]:
+    """[t_lo, t_hi] along the wall u . X = s widened to where its top edge still shows: the run of
+    points (every line_step_m, up to edge_extent_m beyond either end) around [t_lo, t_hi] whose step,
+    median-filtered over 5 points, is at least edge_extent_share of the wall's contrast. The room's
+    measured extent stops short of a far wall's corner when the side wall there was never measured
+    (an L-shaped room's far arm); the edge shows where the wall goes. An end where a known side wall
+    (of ``walls``, perpendicular) stands within known_wall_m stays: past the corner the line runs close
+    to that wall's own top edge in the images."""
+    if config.edge_extent_m <= 0:
+        return t_lo, t_hi
+    along = np.cross(-u, [0.0, 0.0, 1.0])
+    sides = [-float(w.offset) / float(np.asarray(w.normal) @ along) for w in walls
+             if abs(float(np.asarray(w.normal) @ along)) >= config.parallel_min_cos]
+    bounded_lo = any(abs(t - t_lo) <= config.known_wall_m for t in sides)
+    bounded_hi = any(abs(t - t_hi) <= config.known_wall_m for t in sides)
+    if bounded_lo and bounded_hi:
+        return t_lo, t_hi
+    ts = np.arange(t_lo - config.edge_extent_m, t_hi + config.edge_extent_m, config.line_step_m)
+    steps = _edge_contrast(views, depths, depth_Ks, u, ts, np.array([s]), ceiling_z, -1.0, config, per_point=True)[0]
+    k = 2
+    padded = np.concatenate([np.full(k, np.nan), steps, np.full(k, np.nan)])
+    with np.errstate(all="ignore"):
+        smooth = nan_median(np.stack([padded[i:i + len(steps)] for i in range(2 * k + 1)]), axis=0)
+    shows = np.nan_to_num(smooth) >= config.edge_extent_share * contrast
+    inside = (ts >= t_lo) & (ts <= t_hi)
+    lo_i, hi_i = int(np.argmax(inside)), len(ts) - 1 - int(np.argmax(inside[::-1]))
+    while not bounded_lo and lo_i > 0 and shows[lo_i - 1]:
+        lo_i -= 1
+    while not bounded_hi and hi_i < len(ts) - 1 and shows[hi_i + 1]:
+        hi_i += 1
+    return min(t_lo, float(ts[lo_i])), max(t_hi, float(ts[hi_i]))
 
 
 def _first_clear_peak(contrast: np.ndarray, same_share: np.ndarray, n_views: np.ndarray,
@@ -412,6 +452,7 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             # They meet it along the room's direction, where its points lie (median): a small patch
             # measured near the reach can be tilted by a degree or two, which would grow over metres
             s = float(np.median(np.asarray(known.points, np.float64) @ u))
+            t_lo, t_hi = _edge_extent(views, depths, depth_Ks, u, s, ceiling_z, t_lo, t_hi, peak, walls, config)
             support = support_on(normal, s, config.known_reach_share * reach)
             if len(support) < config.min_points:
                 continue
@@ -432,6 +473,7 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
                                                     else walls + [wall], u, s, along, t_lo, t_hi,
                                                     config.reach_share * reach, voxel_m)
             continue
+        t_lo, t_hi = _edge_extent(views, depths, depth_Ks, u, s, ceiling_z, t_lo, t_hi, peak, walls, config)
         support = support_on(normal, s, config.reach_share * reach)
         if len(support) < config.min_points:
             continue
