@@ -462,10 +462,7 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
                                      inferred=np.ones(len(support), bool))
                 planes.append(wall)
             else:
-                was = np.zeros(len(known.points), bool) if known.inferred is None else known.inferred
-                wall = planes[i] = replace(known, points=np.concatenate([np.asarray(known.points, np.float32), support]),
-                                           support=int(known.support + len(support)),
-                                           inferred=np.concatenate([was, np.ones(len(support), bool)]))
+                wall = planes[i] = _with_inferred_points(known, support)
                 walls = [wall if w is known else w for w in walls]
             found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
                           "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": True})
@@ -496,6 +493,13 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
     return planes, found
 
 
+def _with_inferred_points(plane: FragmentPlane, points: np.ndarray) -> FragmentPlane:
+    """The plane with ``points`` (placed along depthless rays) added to its support, flagged inferred."""
+    was = np.zeros(len(plane.points), bool) if plane.inferred is None else np.asarray(plane.inferred, bool)
+    return replace(plane, points=np.concatenate([np.asarray(plane.points, np.float32), points]),
+                   support=int(plane.support + len(points)), inferred=np.concatenate([was, np.ones(len(points), bool)]))
+
+
 def _extend_levels(planes: list, floor, ceiling, rays: DepthRays, valid: np.ndarray, walls: list,
                    u: np.ndarray, s: float, along: np.ndarray, t_lo: float, t_hi: float, min_depth_m: float,
                    voxel_m: float):
@@ -511,9 +515,6 @@ def _extend_levels(planes: list, floor, ceiling, rays: DepthRays, valid: np.ndar
         pts = _hits(rays, ~valid, n_l, -float(np.median(level.points @ n_l)), min_depth_m, walls)
         pts = _voxel_unique(pts[(pts @ u < s) & (pts @ along >= t_lo) & (pts @ along <= t_hi)], voxel_m)
         if len(pts):
-            was = np.zeros(len(level.points), bool) if level.inferred is None else level.inferred
-            planes[i] = replace(level, points=np.concatenate([np.asarray(level.points, np.float32), pts]),
-                                support=int(level.support + len(pts)),
-                                inferred=np.concatenate([was, np.ones(len(pts), bool)]))
+            planes[i] = _with_inferred_points(level, pts)
             floor, ceiling = (planes[i], ceiling) if level is floor else (floor, planes[i])
     return floor, ceiling, planes
