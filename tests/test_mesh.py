@@ -564,6 +564,46 @@ def test_a_wall_ending_short_of_a_corner_meets_the_notched_wall_there():
     assert kept[:, 0].max() == pytest.approx(3.8, abs=1e-9)
 
 
+def test_a_wall_running_on_behind_a_solid_room_wall_is_moved_back():
+    """Wall A (y = 3) runs 18 cm past wall B's plane (x = 4), farther than the 10 cm an outline may
+    normally be moved back. B is a solid room surface (``solid_ids``: every camera in front of it) and
+    its polygon covers the corner line beside A's end (short of it by 5 cm, as a wall's support often
+    is): nothing behind B was seen, so A's end moves onto the line. Where B has a window next to the
+    corner (B still comes near most of the corner line), A's end may run on into the recess behind it
+    and stays."""
+    from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
+
+    a_basis, b_basis = _corner_bases()
+    a = PlanePolygon(1, a_basis, _ccw_ring(a_basis, [[0, 3, 0], [4.18, 3, 0], [4.18, 3, 2.5], [0, 3, 2.5]]))
+    solid_b = PlanePolygon(2, b_basis, _ccw_ring(b_basis, [[4, 0, 0], [4, 2.95, 0], [4, 2.95, 2.5], [4, 0, 2.5]]))
+    window_b = PlanePolygon(2, b_basis, _ccw_ring(b_basis, [[4, 0, 0], [4, 2.95, 0], [4, 2.95, 0.9], [4, 2.0, 0.9],
+                                                          [4, 2.0, 2.1], [4, 2.95, 2.1], [4, 2.95, 2.5], [4, 0, 2.5]]))
+    config = MeshConfig()
+
+    def end_x(b, solid_ids):
+        out = snap_outer_ring(a, [a, b], config.snap_distance_m, 30.0, 16, config.snap_through_m, solid_ids)
+        return a_basis.to_3d(out)[:, 0].max()
+
+    assert end_x(solid_b, frozenset()) == pytest.approx(4.18, abs=1e-9)      # the 10 cm rule alone
+    assert end_x(solid_b, frozenset({2})) == pytest.approx(4.0, abs=1e-9)
+    assert end_x(window_b, frozenset({2})) == pytest.approx(4.18, abs=1e-9)
+
+
+def test_the_solid_room_surfaces_are_those_with_every_camera_in_front():
+    """A room wall, the floor and the ceiling hold every camera on their front side; a partition wall
+    with cameras on both sides and a cabinet front are not solid room surfaces."""
+    from planarrecon_blender.core.mesh.build import _solid_room_surfaces
+
+    floor = _plane(_quad(1, [0, 0, 0], [1, 0, 0], [0, 1, 0], 4.0, 3.0), "floor")
+    ceiling = _plane(_quad(2, [0, 0, 2.5], [0, 1, 0], [1, 0, 0], 3.0, 4.0), "ceiling")
+    wall = _plane(_quad(3, [0, 3, 0], [1, 0, 0], [0, 0, 1], 4.0, 2.5), "wall")
+    partition = _plane(_quad(4, [2, 0, 0], [0, 1, 0], [0, 0, 1], 1.5, 2.5), "wall")
+    cabinet = _plane(_quad(5, [0, 2.5, 0], [1, 0, 0], [0, 0, 1], 1.0, 0.8), "other")
+    cameras = np.array([[1.0, 1.0, 1.5], [3.0, 1.2, 1.6], [1.5, 2.0, 1.4]])
+    assert _solid_room_surfaces([floor, ceiling, wall, partition, cabinet], cameras) == {1, 2, 3}
+    assert _solid_room_surfaces([floor, wall], None) == frozenset()
+
+
 def test_a_wall_running_on_past_its_neighbour_keeps_what_was_seen():
     """Wall A (y = 3) runs 20 cm past wall B's plane (x = 4) into a recess behind it: its end edge lies
     beyond the corner line by more than the 10 cm that an outline may be moved back (it would remove

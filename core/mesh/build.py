@@ -156,6 +156,21 @@ def _front_side(plane: Plane, camera_centres_m: np.ndarray | None) -> tuple[np.n
     return n, d
 
 
+def _solid_room_surfaces(planes: list[Plane], camera_centres_m: np.ndarray | None) -> frozenset:
+    """Ids of the walls, floors and ceilings with every camera ((K, 3) world metres) in front of them:
+    the room's bounding surfaces, which no camera sees behind (empty without cameras)."""
+    if camera_centres_m is None or not len(camera_centres_m):
+        return frozenset()
+    cams = np.asarray(camera_centres_m, float).reshape(-1, 3)
+    solid = set()
+    for plane in planes:
+        if plane.label in ("wall", "floor", "ceiling"):
+            n, d = _front_side(plane, cams)
+            if float((cams @ n + d).min()) > 0.0:
+                solid.add(int(plane.id))
+    return frozenset(solid)
+
+
 def _camera_shadows(n: np.ndarray, d: float, basis, occluders_m: np.ndarray,
                     camera_centres_m: np.ndarray) -> list[np.ndarray] | None:
     """Per camera in front of the plane ``n . x + d = 0`` (``n`` towards the cameras), the shadow
@@ -352,7 +367,7 @@ def build_plane_meshes(planes: list[Plane], config: MeshConfig,
             polys.append(PlanePolygon(int(plane.id), basis, outer, holes))
     if config.snap_distance_m > 0:
         polys = snap_polygons(polys, config.snap_distance_m, config.snap_min_angle_deg, config.max_polygon_vertices,
-                              config.snap_through_m)
+                              config.snap_through_m, _solid_room_surfaces(planes, camera_centres_m))
     parts_of: dict[int, list[PlanePolygon]] = {}
     for poly in polys:
         parts_of.setdefault(poly.plane_id, []).append(poly)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .basis import PlaneBasis
-from .polygon import (clean_ring, clip_ring_halfplane, distance_to_polygon, line_intersection,
+from .polygon import (clean_ring, clip_ring_halfplane, distance_to_polygon, line_intersection, points_in_polygon,
                       polygon_is_valid, ring_is_simple, signed_area)
 
 #: edges must run within this angle of the intersection line to snap, degrees
@@ -30,6 +30,11 @@ _EDGE_SAMPLES = 7
 _MIN_REACH_FRACTION = 0.4
 #: the snap distance never exceeds this fraction of the polygon's smaller extent
 _MAX_SNAP_FRACTION = 0.25
+#: an edge beyond a solid room surface's line by more than the through distance (up to the snap
+#: distance) is moved back when the surface's polygon covers this fraction of the stretch beside it
+#: (_edge_covered): no camera inside the room sees through a solid wall, so what lies behind it is an
+#: overshoot of the support (a wall's support extended past a corner), not a recess behind an opening
+_MIN_COVER_FRACTION = 0.9
 
 
 @dataclass
@@ -59,25 +64,49 @@ def _min_extent(ring: np.ndarray) -> float:
 
 
 def _edge_reaches(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1: np.ndarray,
-                  normal: np.ndarray, offset: float, snap_m: float) -> bool:
+                  normal: np.ndarray, offset: float, snap_m: float, min_fraction: float = _MIN_REACH_FRACTION
+                  ) -> bool:
     """Does ``other``'s polygon come within snap_m of the stretch of the line beside edge p0-p1 (for
-    _MIN_REACH_FRACTION of it)?"""
+    ``min_fraction`` of it)?"""
     t = np.linspace(0.0, 1.0, _EDGE_SAMPLES)[:, None]
     pts = p0 + t * (p1 - p0)
     on_line = pts - (pts @ normal + offset)[:, None] * normal
     in_other = other.basis.to_2d(target.basis.to_3d(on_line))
     d = distance_to_polygon(in_other, other.outer, other.holes)
-    return bool((d <= snap_m).mean() >= _MIN_REACH_FRACTION)
+    return bool((d <= snap_m).mean() >= min_fraction)
+
+
+def _edge_covered(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1: np.ndarray,
+                  normal: np.ndarray, offset: float, snap_m: float) -> bool:
+    """Is ``other``'s polygon solid beside the stretch of the line next to edge p0-p1: for
+    _MIN_COVER_FRACTION of the stretch, does it hold a point within snap_m of the line, straight into
+    ``other``'s side (its outline may stop short of the line by up to the snap distance, but an
+    opening there, such as a doorway in a wall, leaves the stretch uncovered)?"""
+    line = intersection_line_2d(other, target)
+    if line is None:
+        return False
+    t = (np.arange(_EDGE_SAMPLES)[:, None] + 0.5) / _EDGE_SAMPLES      # not the ends: corners may stick out
+    pts = p0 + t * (p1 - p0)
+    on_line = other.basis.to_2d(target.basis.to_3d(pts - (pts @ normal + offset)[:, None] * normal))
+    n_other, off_other = line
+    inward = n_other if other.outer.mean(axis=0) @ n_other + off_other >= 0 else -n_other
+    steps = np.linspace(0.0, snap_m, 6)
+    probes = (on_line[:, None, :] + steps[None, :, None] * inward).reshape(-1, 2)
+    inside = points_in_polygon(probes, other.outer, other.holes).reshape(len(on_line), len(steps))
+    return bool(inside.any(axis=1).mean() >= _MIN_COVER_FRACTION)
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
                     min_angle_deg: float = 30.0, max_vertices: int | None = None,
-                    through_distance_m: float | None = None) -> np.ndarray:
+                    through_distance_m: float | None = None, solid_ids: frozenset = frozenset()) -> np.ndarray:
     """The target's outer ring with its edges snapped to the neighbours' intersection lines: edges
     short of a line (on the ring's side of it) within ``snap_distance_m``, edges beyond it (the
     outline runs through the neighbour) within ``through_distance_m`` (default: the same). Moving an
     edge back removes support the cameras saw (a wall that runs on into a recess behind its
-    neighbour's plane), so that distance is the smaller one. The clipping of what lies beyond a
+    neighbour's plane), so that distance is the smaller one; except behind a neighbour in
+    ``solid_ids`` (room surfaces with every camera in front of them) whose polygon covers the
+    stretch beside the edge (_MIN_COVER_FRACTION): no camera saw what lies behind it, so edges
+    there snap back from as far as ``snap_distance_m``. The clipping of what lies beyond a
     snapped line never takes the ring over ``max_vertices`` (nor over its own count, when that is
     more)."""
     ring = np.asarray(target.outer, float)
@@ -92,7 +121,7 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
     nxt = np.roll(ring, -1, axis=0)
     edge = nxt - ring
     edge_len = np.linalg.norm(edge, axis=1)
-    best = [None] * n  # per edge: (mean distance, normal, offset, neighbour index)
+    best = [None] * n  # per edge: (mean distance, normal, offset, neighbour index, beyond the through distance)
     for j, other in enumerate(neighbours):
         if other.plane_id == target.plane_id or abs(other.basis.normal @ target.basis.normal) > cos_min:
             continue
@@ -102,7 +131,8 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         normal, offset = line
         s = ring @ normal + offset
         inside = 1.0 if centre @ normal + offset >= 0 else -1.0   # the ring's side of the line
-        near = (s * inside >= -through) & (s * inside <= snap)
+        behind_m = snap if other.plane_id in solid_ids else through
+        near = (s * inside >= -behind_m) & (s * inside <= snap)
         if not near.any():
             continue
         for k in np.flatnonzero(near & np.roll(near, -1)):
@@ -111,8 +141,11 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
             dist = 0.5 * (abs(s[k]) + abs(s[(k + 1) % n]))
             if best[k] is not None and best[k][0] <= dist:
                 continue
+            deep = min(s[k] * inside, s[(k + 1) % n] * inside) < -through
+            if deep and not _edge_covered(target, other, ring[k], nxt[k], normal, offset, snap):
+                continue
             if _edge_reaches(target, other, ring[k], nxt[k], normal, offset, snap):
-                best[k] = (dist, normal, offset, j)
+                best[k] = (dist, normal, offset, j, deep)
     if all(b is None for b in best):
         return ring
     # each edge as a line: (point, direction); snapped edges lie on the intersection line
@@ -121,7 +154,7 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         if best[k] is None:
             lines.append((ring[k], edge[k], None))
         else:
-            _, normal, offset, j = best[k]
+            _, normal, offset, j, _ = best[k]
             d = np.array([-normal[1], normal[0]])
             d = d if d @ edge[k] > 0 else -d
             lines.append((ring[k] - (ring[k] @ normal + offset) * normal, d, j))
@@ -134,22 +167,26 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         x = None if ja is not None and ja == jb else line_intersection(pa, da, pb, db, min_sin=0.05)
         if x is None or np.linalg.norm(x - ring[k]) > 3.0 * snap:
             # keep the vertex, projected onto the snapped line(s) it belongs to
-            _, normal, offset, _ = best[k] if jb is not None else best[k - 1]
+            _, normal, offset, _, _ = best[k] if jb is not None else best[k - 1]
             x = ring[k] - (ring[k] @ normal + offset) * normal
         out[k] = x
-    # clip what is left beyond each line the outline was snapped to (only slivers within snap range)
-    snapped_length = {}
+    # clip what is left beyond each line the outline was snapped to (only slivers within snap range;
+    # within the through distance, unless an edge was moved back from farther behind a solid surface)
+    snapped_length, deep_snapped = {}, set()
     for k in range(n):
         if best[k] is not None:
             snapped_length[best[k][3]] = snapped_length.get(best[k][3], 0.0) + edge_len[k]
+            if best[k][4]:
+                deep_snapped.add(best[k][3])
     for j, length in snapped_length.items():
         k = next(k for k in range(n) if best[k] is not None and best[k][3] == j)
-        _, normal, offset, _ = best[k]
+        _, normal, offset, _, _ = best[k]
         centroid_side = np.sign(out.mean(axis=0) @ normal + offset) or 1.0
         clipped = clip_ring_halfplane(out, normal * centroid_side, offset * centroid_side)
         cap = max(n, max_vertices) if max_vertices is not None else len(clipped)
+        behind_m = snap if j in deep_snapped else through
         if 3 <= len(clean_ring(clipped, min_edge_m=1e-4, collinear_sin=1e-4)) <= cap and \
-                abs(signed_area(out)) - abs(signed_area(clipped)) <= through * length:
+                abs(signed_area(out)) - abs(signed_area(clipped)) <= behind_m * length:
             out = clipped
     out = clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4)
     area0 = abs(signed_area(ring))
@@ -161,13 +198,15 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
 
 def snap_polygons(polygons: list[PlanePolygon], snap_distance_m: float,
                   min_angle_deg: float = 30.0, max_vertices: int | None = None,
-                  through_distance_m: float | None = None) -> list[PlanePolygon]:
+                  through_distance_m: float | None = None, solid_ids: frozenset = frozenset()
+                  ) -> list[PlanePolygon]:
     """Snap every polygon's outer ring against all others (tested against the unsnapped outlines,
-    so the result does not depend on the order; ``max_vertices``, ``through_distance_m``: see
-    ``snap_outer_ring``). Holes that no longer fit are dropped."""
+    so the result does not depend on the order; ``max_vertices``, ``through_distance_m``,
+    ``solid_ids``: see ``snap_outer_ring``). Holes that no longer fit are dropped."""
     result = []
     for target in polygons:
-        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg, max_vertices, through_distance_m)
+        outer = snap_outer_ring(target, polygons, snap_distance_m, min_angle_deg, max_vertices, through_distance_m,
+                                solid_ids)
         holes = [h for h in target.holes if polygon_is_valid(outer, [h])]
         result.append(PlanePolygon(target.plane_id, target.basis, outer, holes))
     return result
