@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 
@@ -124,8 +124,8 @@ class EdgeRefineConfig:
 
 @dataclass
 class FarWallConfig:
-    """Walls beyond the depth sensor's range, from their top edge in the colour images
-    (core/detect/far_walls.py; depth backend)."""
+    """Walls beyond the depth sensor's range (depth backend) or in the stereo's holes (mvs backend),
+    from their top edge in the colour images (core/detect/far_walls.py)."""
 
     enabled: bool = True
     #: every this many pixels of each depth map becomes a test ray
@@ -198,12 +198,28 @@ class FarWallConfig:
     photo_search_m: float = 0.2
     photo_min_gain: float = 0.005
     photo_min_agreement: float = 0.55
+    #: a known wall whose top edge is found beyond the reach gains support (off: it is left as it is)
+    extend_known: bool = True
+    #: the floor and ceiling get the depthless rays in front of a new wall (off: only the wall is added)
+    extend_levels: bool = True
+    #: the mvs backend runs the search too, on its stereo depth maps, with ``for_stereo``'s settings:
+    #: a wall the stereo leaves empty (a uniform wall, or one whose fine pattern the stereo's working
+    #: resolution blurs away) is found by its top edge like a wall beyond a sensor's range
+    on_stereo: bool = True
     #: later depth maps overrule that support (core/track/free_space.py): a support point goes where at
     #: least overrule_min_views depth maps, and more than see it on a surface, measure beyond it by more
     #: than overrule_margin_m + overrule_rel_tol times its depth (a window recess, a doorway)
     overrule_margin_m: float = 0.05
     overrule_rel_tol: float = 0.02
     overrule_min_views: int = 2
+
+    def for_stereo(self) -> "FarWallConfig":
+        """These settings for stereo depth maps, whose holes are not a range limit: any hole may be a
+        uniform surface near the cameras, a piece of furniture in front of the wall included. So a wall's
+        support is every hole ray that meets it (``reach_share`` 0), a known wall is not extended (its
+        stereo points may be off by a few centimetres, which growing it would spread) and the floor and
+        ceiling do not grow in front of a new wall (their hole rays may meet furniture first)."""
+        return replace(self, reach_share=0.0, extend_known=False, extend_levels=False)
 
 
 @dataclass
@@ -297,6 +313,10 @@ class TrackConfig:
     steal_margin_m: float = 0.01
     #: support points farther than this from their refitted plane are dropped, metres
     max_support_distance_m: float = 0.06
+    #: weight of a support voxel that no depth measured (inferred along depthless rays by
+    #: core/detect/far_walls.py) in the refit, against 1 for a measured one: a wall placed by its top edge
+    #: seen from afar keeps that place until depth measures it, and then moves to the measured points
+    inferred_weight: float = 0.05
     #: an unmatched fragment plane becomes a map plane only with at least this many free voxels
     min_new_plane_voxels: int = 10
     #: Huber scale of the robust refit of map planes, metres

@@ -362,9 +362,12 @@ class Reconstructor:
             update_messages.append(message)
 
     def _room_planes(self) -> tuple:
-        """(normal, offset) of the map's walls, floors and ceilings so far (world frame)."""
+        """(normal, offset) of the map's walls, floors and ceilings so far (world frame); not those
+        mostly inferred by the far-wall search (a wall placed by its top edge from afar), which would
+        otherwise steer the stereo's fills of later fragments onto themselves."""
+        shares = getattr(self.plane_map, "measured_fractions", lambda: {})()
         return tuple((np.asarray(p.normal, float), float(p.offset)) for p in self._planes()
-                     if p.label in ("wall", "floor", "ceiling"))
+                     if p.label in ("wall", "floor", "ceiling") and shares.get(int(p.id), 1.0) >= 0.5)
 
     def _planes(self) -> list[Plane]:
         return list(self.plane_map.planes()) if self.plane_map is not None else []
@@ -523,23 +526,27 @@ class Reconstructor:
         logger.info(msg)
 
     def _with_far_walls(self, fragment_planes: list, frames: list[Frame], views: list[DepthView], index: int) -> list:
-        """The fragment's planes plus the walls its colour images show beyond the depth maps' reach
-        (core.detect.far_walls); ``views`` are the frames' depth views, in order."""
+        """The fragment's planes plus the walls its colour images show where its depth maps have none
+        (core.detect.far_walls): beyond a depth sensor's range, or in the stereo's holes (mvs backend,
+        ``FarWallConfig.for_stereo``); ``views`` are the frames' depth views, in order."""
         from .detect.far_walls import find_far_walls
         from .detect.planes import FragmentPlane
 
-        with_depth = [f for f in frames if f.depth_m is not None]
+        stereo = self.backend != "depth"
+        with_depth = list(frames) if stereo else [f for f in frames if f.depth_m is not None]
         if len(with_depth) != len(views) or not all(isinstance(p, FragmentPlane) for p in fragment_planes):
             return fragment_planes             # planes of a caller's own detector pass through
+        config = self.config.far_walls.for_stereo() if stereo else self.config.far_walls
         map_planes = [p for p in self._planes() if hasattr(p, "normal") and hasattr(p, "points")]
         planes, found = find_far_walls(fragment_planes, map_planes, [f.color for f in with_depth],
                                        [f.K_color for f in with_depth], [v.depth_m for v in views],
                                        [v.K for v in views], [v.pose_c2w for v in views],
-                                       float(self.config.voxel_size_m), self.config.far_walls, self.config.edge_refine)
+                                       float(self.config.voxel_size_m), config, self.config.edge_refine)
+        where = "where the stereo found no depth" if stereo else "past the depth maps' range"
         for wall in found:
-            logger.info("fragment %d: %s %.2f m beyond the cameras, past the depth maps' range, from its top "
-                        "edge (contrast %.0f, %d points)", index, "a known wall extended" if wall["known"] else "a wall",
-                        wall["distance_m"], wall["contrast"], wall["points"])
+            logger.info("fragment %d: %s %.2f m beyond the cameras, %s, from its top edge (contrast %.0f, "
+                        "%d points)", index, "a known wall extended" if wall["known"] else "a wall",
+                        wall["distance_m"], where, wall["contrast"], wall["points"])
         return planes
 
     def _overrule_inferred(self, views: list[DepthView]) -> tuple[list[int], list[int]]:
@@ -618,7 +625,9 @@ class Reconstructor:
                 fragment_planes = detector(points, normals, weights, vs, cfg.detect)
                 if self.backend == "mvs" and cfg.photo_refine.enabled and fragment_planes:
                     fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine, cfg.edge_refine)
-                if self.backend == "depth" and cfg.far_walls.enabled and fragment_planes:
+                # a set of photos has no fragments of neighbouring keyframes whose edges could be compared
+                if cfg.far_walls.enabled and fragment_planes and (self.backend == "depth" or (
+                        self.backend == "mvs" and cfg.far_walls.on_stereo and self._photo_views is None)):
                     fragment_planes = self._with_far_walls(fragment_planes, frames, views, index)
                 timings["detect"] = 1000.0 * (time.perf_counter() - t0)
             n_frag_planes = len(fragment_planes)

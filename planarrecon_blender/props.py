@@ -74,8 +74,8 @@ class PlanarReconSettings(bpy.types.PropertyGroup):
                     "behind a wardrobe or under a desk); openings the cameras saw through stay open")
     far_walls: BoolProperty(
         name="Walls Beyond Depth Range", default=True,
-        description="Depth input: find the walls past the depth sensor's range (a far wall of a large room) "
-                    "by their top edge in the colour images")
+        description="Find the walls past the depth sensor's range (a far wall of a large room), or those the "
+                    "RGB-only stereo leaves empty, by their top edge in the colour images")
     create_cameras: BoolProperty(
         name="Create Cameras", default=True,
         description="On import, add one camera per keyframe with its image as background")

@@ -197,3 +197,63 @@ def test_the_support_reaches_as_far_as_the_top_edge_shows_unless_a_side_wall_sta
                          support=0)       # x = -3, that is t = 3
     lo, hi = _edge_extent(views, depths, [K] * len(depths), u, 6.5, CEILING_M, -1.0, 2.9, 60.0, [side], cfg)
     assert hi == 2.9 and abs(lo + 3.0) < 0.3, (lo, hi)
+
+
+def test_a_mostly_inferred_wall_does_not_guide_the_stereo_of_later_fragments():
+    """The mvs stereo fills a fragment's holes with the map's room planes (core.geometry.mvs_layout). A
+    wall the far-wall search placed from afar is left out of them until measured points make up half of
+    its support: else it would steer the later fragments' fills onto itself, and they would then count
+    as measured where it stands."""
+    from planarrecon_blender.core.config import ReconConfig, TrackConfig
+    from planarrecon_blender.core.pipeline import Reconstructor
+    from planarrecon_blender.core.track.plane_map import PlaneMap
+
+    rng = np.random.default_rng(3)
+    xs, zs = np.meshgrid(np.arange(0.0, 2.0, 0.02), np.arange(0.0, 2.0, 0.02))
+    wall_pts = np.stack([xs.ravel(), np.full(xs.size, 4.0), zs.ravel()], 1) + rng.normal(0, 0.003, (xs.size, 3))
+    xs, ys = np.meshgrid(np.arange(0.0, 2.0, 0.02), np.arange(0.0, 3.0, 0.02))
+    floor_pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], 1) + rng.normal(0, 0.003, (xs.size, 3))
+    rec = Reconstructor(ReconConfig(geometry="mvs"))
+    rec.plane_map = PlaneMap(0.04, TrackConfig())
+    rec.plane_map.integrate([
+        FragmentPlane(np.array([0.0, 0.0, 1.0]), 0.0, floor_pts.astype(np.float32), len(floor_pts)),
+        FragmentPlane(np.array([0.0, -1.0, 0.0]), 4.0, wall_pts.astype(np.float32), len(wall_pts),
+                      inferred=np.ones(len(wall_pts), bool))], 0)
+    assert {p.label for p in rec.plane_map.planes()} == {"floor", "wall"}
+    normals = [tuple(np.round(n, 3)) for n, _ in rec._room_planes()]
+    assert normals == [(0.0, 0.0, 1.0)]
+    # measured over its whole extent, the wall is one of the room planes
+    rec.plane_map.integrate([FragmentPlane(np.array([0.0, -1.0, 0.0]), 4.0, wall_pts.astype(np.float32),
+                                           len(wall_pts))], 1)
+    assert len(rec._room_planes()) == 2
+
+
+def test_a_wall_the_stereo_left_empty_is_found_with_the_stereo_settings():
+    """A uniform far wall 3.5 m away, well within the depth maps' range, that the stereo left as a hole
+    (every pixel of it without depth). With ``for_stereo`` it is found by its top edge and supported by
+    its hole rays between floor and ceiling, and the floor and ceiling stay as they were (a stereo hole
+    in front of the wall may be furniture); the depth settings would extend them."""
+    colours, depths, poses, planes_pts = [], [], [], {}
+    for x, yaw in [(-0.6, -8.0), (-0.3, -3.0), (0.0, 0.0), (0.3, 4.0), (0.6, 9.0)]:
+        pose = _pose(x, yaw)
+        rgb, depth, which, points = _render(pose, 3.5, False)
+        depth = np.where(which.reshape(H, W) == 5, 0.0, depth).astype(np.float32)   # the stereo's hole
+        colours.append(rgb)
+        depths.append(depth)
+        poses.append(pose)
+        seen = depth.reshape(-1) > 0
+        for k in np.unique(which[seen]):
+            planes_pts.setdefault(int(k), []).append(points[seen & (which == k)][::7])
+    room = _room(3.5)
+    fragment = [FragmentPlane(normal=room[k][0], offset=room[k][1], points=np.concatenate(p).astype(np.float32),
+                              support=sum(len(q) for q in p)) for k, p in planes_pts.items()]
+    assert 5 not in planes_pts
+    Ks = [K] * len(colours)
+    planes, found = find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig().for_stereo())
+    assert len(found) == 1 and not found[0]["known"], found
+    wall = planes[-1]
+    assert float(wall.normal @ [0.0, -1.0, 0.0]) > 0.99 and abs(float(wall.offset) - 3.5) < 0.1, wall.offset
+    assert wall.points[:, 2].min() < 0.3 and wall.points[:, 2].max() > CEILING_M - 0.3
+    assert len(planes) == len(fragment) + 1 and all(p is q for p, q in zip(planes, fragment))  # levels as they were
+    planes_depth, _ = find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig())
+    assert any(p is not q for p, q in zip(planes_depth, fragment))

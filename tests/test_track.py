@@ -448,3 +448,30 @@ def test_measured_points_replace_inferred_ones_and_only_inferred_support_can_be_
     new_id = max(p.id for p in plane_map.planes())
     changed, removed = plane_map.drop_seen_through(everything)
     assert removed == [new_id] and new_id not in {p.id for p in plane_map.planes()}
+
+
+def test_a_measured_part_places_a_wall_whose_larger_support_was_inferred():
+    """A wall inferred 5 cm behind the true one over 2 m x 2 m (placed by its top edge from afar); a later
+    fragment measures 0.5 m x 2 m of it, in other voxels. The refit weighs inferred voxels at
+    ``inferred_weight``: the wall goes through the measured points (median distance under 5 mm); with
+    equal weights the inferred ones, 4 to 1, pull it off them by twice that. ``measured_fractions``
+    tells how much of the wall was measured."""
+    rng = np.random.default_rng(7)
+    n = np.array([0.0, -1.0, 0.0])
+    inferred_pts = _wall_patch(0.5, 2.5, 0.0, 2.0, 3.05, rng)
+    measured_pts = _wall_patch(0.0, 0.5, 0.0, 2.0, 3.00, rng)
+
+    def fused(config: TrackConfig) -> tuple[float, float]:
+        plane_map = PlaneMap(VOXEL, config)
+        plane_map.integrate([FragmentPlane(n, 3.05, inferred_pts.astype(np.float32), len(inferred_pts),
+                                           inferred=np.ones(len(inferred_pts), bool))], 0)
+        assert list(plane_map.measured_fractions().values()) == [0.0]
+        plane_map.integrate([FragmentPlane(n, 3.00, measured_pts.astype(np.float32), len(measured_pts))], 1)
+        (wall,) = plane_map.planes()
+        off_measured = float(np.median(np.abs(measured_pts @ wall.normal + wall.offset)))
+        return off_measured, plane_map.measured_fractions()[wall.id]
+
+    off_weighted, share = fused(TrackConfig())
+    off_equal, _ = fused(TrackConfig(inferred_weight=1.0))
+    assert off_weighted < 0.005 and off_equal > 0.008, (off_weighted, off_equal)
+    assert 0.15 < share < 0.4

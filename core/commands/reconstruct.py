@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-fill-hidden", action="store_true",
                         help="leave the parts of planes hidden behind other planes (the floor under a bed) open")
     parser.add_argument("--no-far-walls", action="store_true",
-                        help="depth input: do not look for walls beyond the depth maps' range in the colour images")
+                        help="do not look for walls beyond the depth maps' range, or in the stereo's holes (RGB input), "
+                             "in the colour images")
     parser.add_argument("--texture-report", action="store_true",
                         help="also write texture_quality.json: PSNR/SSIM of the textured planes in held-out "
                              "(non-key) frames, triangles per plane, texturing time")

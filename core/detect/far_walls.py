@@ -1,4 +1,5 @@
-"""Walls beyond the depth sensor's range, found by their top edge in the colour images (RGB-D input).
+"""Walls beyond the depth sensor's range, found by their top edge in the colour images (RGB-D input;
+and walls the RGB-only stereo leaves empty).
 
 A depth sensor returns nothing past its working range (a phone's LiDAR about 5 m, a structured-light
 camera 4-5 m), so in a room wider than that the far wall, and the floor and ceiling in front of it,
@@ -34,6 +35,12 @@ cameras):
    in front of it, so they reach the wall. These points are flagged ``inferred``: the map lets later
    measured points replace them and later depth maps that see through them remove them
    (core.track.free_space).
+
+The mvs backend runs the same search on its stereo depth maps (``FarWallConfig.for_stereo``): there
+a hole is not a range limit but a surface the stereo could not match, such as a uniform wall or one
+whose fine pattern its working resolution blurs away, so every hole ray meeting the wall supports it,
+known walls are not grown and the floor and ceiling are not extended (a hole may be a uniform piece of
+furniture in front of the wall).
 
 Units: metres; planes ``normal . x + offset = 0`` in the z-up world with the normal on the cameras'
 side; poses camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at
@@ -446,6 +453,8 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             return _voxel_unique(hit, voxel_m)
 
         known = _known_wall(walls, normal, s, config)
+        if known is not None and not config.extend_known:
+            continue                  # that wall, seen: nothing to add
         if known is not None:
             # a known wall seen beyond the sensor's reach: the rays that meet it farther than any measured
             # depth (not the depthless patches, such as a window, of the part within reach) extend it.
@@ -488,8 +497,9 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
         planes.append(wall)
         found.append({"direction_deg": float((np.degrees(yaw) + 90.0 * k) % 360.0), "distance_m": s - near,
                       "contrast": peak, "median_contrast": median, "points": int(len(support)), "known": False})
-        floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, walls + [wall], u, s, along,
-                                                t_lo, t_hi, config.reach_share * reach, voxel_m)
+        if config.extend_levels:
+            floor, ceiling, planes = _extend_levels(planes, floor, ceiling, rays, valid, walls + [wall], u, s, along,
+                                                    t_lo, t_hi, config.reach_share * reach, voxel_m)
     return planes, found
 
 

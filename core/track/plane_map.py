@@ -153,6 +153,12 @@ class PlaneMap:
                               min_area_m2=cfg.label_min_area_m2, wall_min_area_m2=cfg.label_wall_min_area_m2)
         return dict(zip(ids, labels))
 
+    def measured_fractions(self) -> dict[int, float]:
+        """Per map plane id, the share of its support voxels that some depth measured (the others were
+        inferred along depthless rays, core.detect.far_walls)."""
+        with self._lock:
+            return {k: float(r.measured.mean()) if len(r.measured) else 1.0 for k, r in self._records.items()}
+
     def support_voxels(self, plane_id: int) -> np.ndarray:
         """Integer voxel coordinates (K, 3) int64 of one plane's support voxels (voxel = floor(x / size))."""
         with self._lock:
@@ -422,19 +428,26 @@ class PlaneMap:
             return None, np.array([0.0, 0.0, 1.0])
         return best.id, n
 
+    def _fit_weights(self, rec: _Record) -> np.ndarray:
+        """Per support voxel its weight in plane fits: its observation count, times ``inferred_weight``
+        where no depth measured it."""
+        return rec.counts * np.where(rec.measured, 1.0, self.config.inferred_weight)
+
     def _refit(self, pid: int) -> None:
-        """Refit from the plane's support points; drop (and free) support points far from the new plane.
+        """Refit from the plane's support points (those no depth measured weigh ``inferred_weight``); drop
+        (and free) support points far from the new plane.
         A horizontal plane within ``level_snap_deg`` of level (``_level_reference``: +z, or the main floor's
         normal in a tilted world) is made exactly level: only its offset is fitted."""
         rec = self._records.get(pid)
         if rec is None or len(rec.keys) < 3:
             return
         cfg = self.config
-        n, d = fit_plane(rec.points, rec.counts, rec.normal, cfg.huber_scale_m, cfg.max_support_distance_m)
+        weights = self._fit_weights(rec)
+        n, d = fit_plane(rec.points, weights, rec.normal, cfg.huber_scale_m, cfg.max_support_distance_m)
         if self._level is not None and self._level[0] != pid:
             up = self._level[1]
             if abs(float(n @ up)) >= np.cos(np.radians(cfg.level_snap_deg)):
-                n, d = fit_plane(rec.points, rec.counts, up if n @ up > 0 else -up, cfg.huber_scale_m,
+                n, d = fit_plane(rec.points, weights, up if n @ up > 0 else -up, cfg.huber_scale_m,
                                  cfg.max_support_distance_m, fixed_normal=True)
         far = np.abs(rec.points @ n + d) > cfg.max_support_distance_m
         if far.any() and (~far).sum() >= 3:
@@ -495,7 +508,7 @@ class PlaneMap:
             if not (contact_close(ra, rb) and contact_close(rb, ra)):
                 continue
             pts = np.concatenate([ra.points, rb.points])
-            wts = np.concatenate([ra.counts, rb.counts])
+            wts = np.concatenate([self._fit_weights(ra), self._fit_weights(rb)])
             ref = ra.normal if len(ra.keys) >= len(rb.keys) else rb.normal
             n, d = fit_plane(pts, wts, ref, cfg.huber_scale_m, cfg.max_support_distance_m)
             rms = float(np.sqrt(np.average((pts @ n + d) ** 2, weights=wts)))
@@ -576,7 +589,7 @@ class PlaneMap:
                             and hidden < cfg.gap_min_hidden_fraction:
                         continue
                 pts = np.concatenate([ra.points, rb.points])
-                wts = np.concatenate([ra.counts, rb.counts])
+                wts = np.concatenate([self._fit_weights(ra), self._fit_weights(rb)])
                 ref = ra.normal if len(ra.keys) >= len(rb.keys) else rb.normal
                 n, d = fit_plane(pts, wts, ref, cfg.huber_scale_m, cfg.max_support_distance_m)
                 rms = float(np.sqrt(np.average((pts @ n + d) ** 2, weights=wts)))
