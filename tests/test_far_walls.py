@@ -61,11 +61,15 @@ def _render(pose: np.ndarray, far_wall_m: float, window: bool, recess_m: float =
     return rgb.reshape(H, W, 3), depth.reshape(H, W).astype(np.float32), which, points
 
 
-def _fragment(far_wall_m: float, window: bool = False):
+def _fragment(far_wall_m: float, window: bool = False, far_wall_hole: bool = False):
+    """(fragment planes from the measured depth, colours, depths, poses) of five keyframes;
+    ``far_wall_hole``: the far wall has no depth anywhere (a stereo hole, whatever its distance)."""
     colours, depths, poses, planes_pts = [], [], [], {}
     for x, yaw in [(-0.6, -8.0), (-0.3, -3.0), (0.0, 0.0), (0.3, 4.0), (0.6, 9.0)]:
         pose = _pose(x, yaw)
         rgb, depth, which, points = _render(pose, far_wall_m, window)
+        if far_wall_hole:
+            depth = np.where(which.reshape(H, W) == 5, 0.0, depth).astype(np.float32)
         colours.append(rgb)
         depths.append(depth)
         poses.append(pose)
@@ -233,21 +237,8 @@ def test_a_wall_the_stereo_left_empty_is_found_with_the_stereo_settings():
     (every pixel of it without depth). With ``for_stereo`` it is found by its top edge and supported by
     its hole rays between floor and ceiling, and the floor and ceiling stay as they were (a stereo hole
     in front of the wall may be furniture); the depth settings would extend them."""
-    colours, depths, poses, planes_pts = [], [], [], {}
-    for x, yaw in [(-0.6, -8.0), (-0.3, -3.0), (0.0, 0.0), (0.3, 4.0), (0.6, 9.0)]:
-        pose = _pose(x, yaw)
-        rgb, depth, which, points = _render(pose, 3.5, False)
-        depth = np.where(which.reshape(H, W) == 5, 0.0, depth).astype(np.float32)   # the stereo's hole
-        colours.append(rgb)
-        depths.append(depth)
-        poses.append(pose)
-        seen = depth.reshape(-1) > 0
-        for k in np.unique(which[seen]):
-            planes_pts.setdefault(int(k), []).append(points[seen & (which == k)][::7])
-    room = _room(3.5)
-    fragment = [FragmentPlane(normal=room[k][0], offset=room[k][1], points=np.concatenate(p).astype(np.float32),
-                              support=sum(len(q) for q in p)) for k, p in planes_pts.items()]
-    assert 5 not in planes_pts
+    fragment, colours, depths, poses = _fragment(3.5, far_wall_hole=True)
+    assert all(abs(float(p.normal @ [0.0, -1.0, 0.0])) < 0.9 for p in fragment)   # the stereo never saw it
     Ks = [K] * len(colours)
     planes, found = find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig().for_stereo())
     assert len(found) == 1 and not found[0]["known"], found
