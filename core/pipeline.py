@@ -42,6 +42,10 @@ from .planes import Plane
 
 logger = logging.getLogger(__name__)
 
+#: a map wall, floor or ceiling guides the stereo layout fills of later fragments (mvs backend) once at
+#: least this share of its support voxels was measured, not inferred by the far-wall search
+_MIN_MEASURED_SHARE_TO_GUIDE_STEREO = 0.5
+
 GEOMETRY_BACKENDS = ("depth", "mvs", "neural", "auto")
 #: mvs on a set of still photos: partners farther than this score less (core.geometry.mvs.MvsConfig)
 PHOTO_SET_MAX_BASELINE_M = 0.8
@@ -365,9 +369,10 @@ class Reconstructor:
         """(normal, offset) of the map's walls, floors and ceilings so far (world frame); not those
         mostly inferred by the far-wall search (a wall placed by its top edge from afar), which would
         otherwise steer the stereo's fills of later fragments onto themselves."""
-        shares = getattr(self.plane_map, "measured_fractions", lambda: {})()
+        shares = getattr(self.plane_map, "measured_fractions", lambda: {})()   # a caller's own map may lack it
         return tuple((np.asarray(p.normal, float), float(p.offset)) for p in self._planes()
-                     if p.label in ("wall", "floor", "ceiling") and shares.get(int(p.id), 1.0) >= 0.5)
+                     if p.label in ("wall", "floor", "ceiling")
+                     and shares.get(int(p.id), 1.0) >= _MIN_MEASURED_SHARE_TO_GUIDE_STEREO)
 
     def _planes(self) -> list[Plane]:
         return list(self.plane_map.planes()) if self.plane_map is not None else []
@@ -625,7 +630,7 @@ class Reconstructor:
                 fragment_planes = detector(points, normals, weights, vs, cfg.detect)
                 if self.backend == "mvs" and cfg.photo_refine.enabled and fragment_planes:
                     fragment_planes = _photo_refined(fragment_planes, frames, cfg.photo_refine, cfg.edge_refine)
-                # a set of photos has no fragments of neighbouring keyframes whose edges could be compared
+                # not for a set of photos: its stereo views need not be the fragment's keyframes
                 if cfg.far_walls.enabled and fragment_planes and (self.backend == "depth" or (
                         self.backend == "mvs" and cfg.far_walls.on_stereo and self._photo_views is None)):
                     fragment_planes = self._with_far_walls(fragment_planes, frames, views, index)

@@ -64,16 +64,15 @@ def _min_extent(ring: np.ndarray) -> float:
 
 
 def _edge_reaches(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1: np.ndarray,
-                  normal: np.ndarray, offset: float, snap_m: float, min_fraction: float = _MIN_REACH_FRACTION
-                  ) -> bool:
+                  normal: np.ndarray, offset: float, snap_m: float) -> bool:
     """Does ``other``'s polygon come within snap_m of the stretch of the line beside edge p0-p1 (for
-    ``min_fraction`` of it)?"""
+    _MIN_REACH_FRACTION of it)?"""
     t = np.linspace(0.0, 1.0, _EDGE_SAMPLES)[:, None]
     pts = p0 + t * (p1 - p0)
     on_line = pts - (pts @ normal + offset)[:, None] * normal
     in_other = other.basis.to_2d(target.basis.to_3d(on_line))
     d = distance_to_polygon(in_other, other.outer, other.holes)
-    return bool((d <= snap_m).mean() >= min_fraction)
+    return bool((d <= snap_m).mean() >= _MIN_REACH_FRACTION)
 
 
 def _edge_covered(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1: np.ndarray,
