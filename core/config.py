@@ -216,10 +216,11 @@ class FarWallConfig:
     def for_stereo(self) -> "FarWallConfig":
         """These settings for stereo depth maps, whose holes are not a range limit: any hole may be a
         uniform surface near the cameras, a piece of furniture in front of the wall included. So a wall's
-        support is every hole ray that meets it (``reach_share`` 0), a known wall is not extended (its
-        stereo points may be off by a few centimetres, which growing it would spread) and the floor and
-        ceiling do not grow in front of a new wall (their hole rays may meet furniture first)."""
-        return replace(self, reach_share=0.0, extend_known=False, extend_levels=False)
+        support is every hole ray that meets it (``reach_share``, ``known_reach_share`` 0), a known wall is
+        not extended unless its support is mostly inferred too (its stereo points may be off by a few
+        centimetres, which growing it would spread) and the floor and ceiling do not grow in front of a
+        new wall (their hole rays may meet furniture first)."""
+        return replace(self, reach_share=0.0, known_reach_share=0.0, extend_known=False, extend_levels=False)
 
 
 @dataclass

@@ -42,9 +42,10 @@ from .planes import Plane
 
 logger = logging.getLogger(__name__)
 
-#: a map wall, floor or ceiling guides the stereo layout fills of later fragments (mvs backend) once at
-#: least this share of its support voxels was measured, not inferred by the far-wall search
-_MIN_MEASURED_SHARE_TO_GUIDE_STEREO = 0.5
+#: a map plane with less than this share of its support voxels measured (the rest inferred by the far-wall
+#: search) counts as inferred: on the mvs backend it does not guide the stereo layout fills of later
+#: fragments, and the far-wall search may extend it
+_MIN_MEASURED_SHARE = 0.5
 
 GEOMETRY_BACKENDS = ("depth", "mvs", "neural", "auto")
 #: mvs on a set of still photos: partners farther than this score less (core.geometry.mvs.MvsConfig)
@@ -372,7 +373,7 @@ class Reconstructor:
         shares = getattr(self.plane_map, "measured_fractions", lambda: {})()   # a caller's own map may lack it
         return tuple((np.asarray(p.normal, float), float(p.offset)) for p in self._planes()
                      if p.label in ("wall", "floor", "ceiling")
-                     and shares.get(int(p.id), 1.0) >= _MIN_MEASURED_SHARE_TO_GUIDE_STEREO)
+                     and shares.get(int(p.id), 1.0) >= _MIN_MEASURED_SHARE)
 
     def _planes(self) -> list[Plane]:
         return list(self.plane_map.planes()) if self.plane_map is not None else []
@@ -543,10 +544,13 @@ class Reconstructor:
             return fragment_planes             # planes of a caller's own detector pass through
         config = self.config.far_walls.for_stereo() if stereo else self.config.far_walls
         map_planes = [p for p in self._planes() if hasattr(p, "normal") and hasattr(p, "points")]
+        shares = getattr(self.plane_map, "measured_fractions", dict)()
+        inferred_ids = frozenset(k for k, share in shares.items() if share < _MIN_MEASURED_SHARE)
         planes, found = find_far_walls(fragment_planes, map_planes, [f.color for f in with_depth],
                                        [f.K_color for f in with_depth], [v.depth_m for v in views],
                                        [v.K for v in views], [v.pose_c2w for v in views],
-                                       float(self.config.voxel_size_m), config, self.config.edge_refine)
+                                       float(self.config.voxel_size_m), config, self.config.edge_refine,
+                                       inferred_ids)
         where = "where the stereo found no depth" if stereo else "past the depth maps' range"
         for wall in found:
             logger.info("fragment %d: %s %.2f m beyond the cameras, %s, from its top edge (contrast %.0f, "

@@ -248,3 +248,27 @@ def test_a_wall_the_stereo_left_empty_is_found_with_the_stereo_settings():
     assert len(planes) == len(fragment) + 1 and all(p is q for p, q in zip(planes, fragment))  # levels as they were
     planes_depth, _ = find_far_walls(fragment, [], colours, Ks, depths, Ks, poses, 0.04, FarWallConfig())
     assert any(p is not q for p, q in zip(planes_depth, fragment))
+
+
+def test_with_the_stereo_settings_a_known_wall_grows_only_when_it_was_inferred_too():
+    """The far wall of the stereo test (a hole at 3.5 m) is already in the map as a 1 m x 1 m patch. With
+    ``for_stereo`` that known wall is left as it is when it was measured (stereo points may be a few
+    centimetres off); when the map marks it mostly inferred (found by its top edge before), it gains
+    the hole rays across its width, on its plane."""
+    from planarrecon_blender.core.planes import Plane
+
+    fragment, colours, depths, poses = _fragment(3.5, far_wall_hole=True)
+    xs, zs = np.meshgrid(np.arange(-0.5, 0.5, 0.04), np.arange(1.0, 2.0, 0.04))
+    patch = np.stack([xs.ravel(), np.full(xs.size, 3.49), zs.ravel()], 1).astype(np.float32)
+    known = Plane(id=7, normal=np.array([0.0, -1.0, 0.0]), offset=3.49, points=patch, support=float(len(patch)),
+                  label="wall")
+    Ks = [K] * len(colours)
+    stereo = FarWallConfig().for_stereo()
+    planes, found = find_far_walls(fragment, [known], colours, Ks, depths, Ks, poses, 0.04, stereo)
+    assert found == [] and len(planes) == len(fragment)
+    planes, found = find_far_walls(fragment, [known], colours, Ks, depths, Ks, poses, 0.04, stereo,
+                                   inferred_map_ids=frozenset({7}))
+    assert len(found) == 1 and found[0]["known"], found
+    wall = planes[-1]
+    assert np.all(np.abs(wall.points[:, 1] - 3.49) < 1e-3) and wall.inferred.all()
+    assert wall.points[:, 0].max() - wall.points[:, 0].min() > 2.0

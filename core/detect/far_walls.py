@@ -39,8 +39,9 @@ cameras):
 The mvs backend runs the same search on its stereo depth maps (``FarWallConfig.for_stereo``): there
 a hole is not a range limit but a surface the stereo could not match, such as a uniform wall or one
 whose fine pattern its working resolution blurs away, so every hole ray meeting the wall supports it,
-known walls are not grown and the floor and ceiling are not extended (a hole may be a uniform piece of
-furniture in front of the wall).
+known walls are grown only when they were found so too (their measured points may be a few
+centimetres off, which growing would spread) and the floor and ceiling are not extended (a hole may be
+a uniform piece of furniture in front of the wall).
 
 Units: metres; planes ``normal . x + offset = 0`` in the z-up world with the normal on the cameras'
 side; poses camera-to-world with OpenCV camera axes; pixel (row i, column j) has its centre at
@@ -380,14 +381,18 @@ def _known_wall(walls: list, normal: np.ndarray, s: float, config: FarWallConfig
 def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, colors: list[np.ndarray],
                    color_Ks: list[np.ndarray], depths: list[np.ndarray], depth_Ks: list[np.ndarray],
                    poses_c2w: list[np.ndarray], voxel_m: float, config: FarWallConfig,
-                   edge_config: EdgeRefineConfig | None = None) -> tuple[list[FragmentPlane], list[dict]]:
+                   edge_config: EdgeRefineConfig | None = None, inferred_map_ids: frozenset = frozenset()
+                   ) -> tuple[list[FragmentPlane], list[dict]]:
     """The fragment's planes with the walls found beyond the depth range added (and the floor and
     ceiling extended to them), and one record per accepted wall (direction, distance beyond the
     cameras, contrast, points).
 
     ``map_planes`` (the global map's planes so far) stand in for a floor, ceiling or wall direction
     the fragment's own planes lack, and count as known walls. Nothing changes when the keyframes'
-    depth maps have no large depthless area between floor and ceiling."""
+    depth maps have no large depthless area between floor and ceiling. ``inferred_map_ids``: the map
+    planes whose support is mostly inferred; with ``extend_known`` off, such a known wall (and a
+    fragment plane mostly inferred) is still extended: its place came from its top edge, as the new
+    support's does, not from measured points a few centimetres off."""
     edge_config = edge_config or EdgeRefineConfig()
     if not config.enabled or not colors or len(colors) != len(depths) or any(np.ndim(c) != 3 for c in colors):
         return fragment_planes, []
@@ -413,6 +418,8 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
     centres = np.stack([np.asarray(T, np.float64)[:3, 3] for T in poses_c2w])
     walls = [p for p in list(fragment_planes) + list(map_planes)
              if abs(float(p.normal[2])) <= edge_config.max_wall_abs_nz and len(p.points) >= config.min_points]
+    inferred_walls = {id(p) for p in walls if getattr(p, "id", None) in inferred_map_ids
+                      or (getattr(p, "inferred", None) is not None and float(np.mean(p.inferred)) > 0.5)}
     views = gray = None
     planes = list(fragment_planes)
     found: list[dict] = []
@@ -453,7 +460,7 @@ def find_far_walls(fragment_planes: list[FragmentPlane], map_planes: list, color
             return _voxel_unique(hit, voxel_m)
 
         known = _known_wall(walls, normal, s, config)
-        if known is not None and not config.extend_known:
+        if known is not None and not (config.extend_known or id(known) in inferred_walls):
             continue                  # that wall, seen: nothing to add
         if known is not None:
             # a known wall seen beyond the sensor's reach: the rays that meet it farther than any measured
