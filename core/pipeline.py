@@ -370,10 +370,15 @@ class Reconstructor:
         """(normal, offset) of the map's walls, floors and ceilings so far (world frame); not those
         mostly inferred by the far-wall search (a wall placed by its top edge from afar), which would
         otherwise steer the stereo's fills of later fragments onto themselves."""
-        shares = getattr(self.plane_map, "measured_fractions", lambda: {})()   # a caller's own map may lack it
+        inferred = self._inferred_plane_ids()
         return tuple((np.asarray(p.normal, float), float(p.offset)) for p in self._planes()
-                     if p.label in ("wall", "floor", "ceiling")
-                     and shares.get(int(p.id), 1.0) >= _MIN_MEASURED_SHARE)
+                     if p.label in ("wall", "floor", "ceiling") and int(p.id) not in inferred)
+
+    def _inferred_plane_ids(self) -> frozenset:
+        """Ids of the map planes with under _MIN_MEASURED_SHARE of their support measured (empty for a
+        caller's own map without ``measured_fractions``)."""
+        shares = getattr(self.plane_map, "measured_fractions", dict)()
+        return frozenset(k for k, share in shares.items() if share < _MIN_MEASURED_SHARE)
 
     def _planes(self) -> list[Plane]:
         return list(self.plane_map.planes()) if self.plane_map is not None else []
@@ -544,13 +549,11 @@ class Reconstructor:
             return fragment_planes             # planes of a caller's own detector pass through
         config = self.config.far_walls.for_stereo() if stereo else self.config.far_walls
         map_planes = [p for p in self._planes() if hasattr(p, "normal") and hasattr(p, "points")]
-        shares = getattr(self.plane_map, "measured_fractions", dict)()
-        inferred_ids = frozenset(k for k, share in shares.items() if share < _MIN_MEASURED_SHARE)
         planes, found = find_far_walls(fragment_planes, map_planes, [f.color for f in with_depth],
                                        [f.K_color for f in with_depth], [v.depth_m for v in views],
                                        [v.K for v in views], [v.pose_c2w for v in views],
                                        float(self.config.voxel_size_m), config, self.config.edge_refine,
-                                       inferred_ids)
+                                       self._inferred_plane_ids())
         where = "where the stereo found no depth" if stereo else "past the depth maps' range"
         for wall in found:
             logger.info("fragment %d: %s %.2f m beyond the cameras, %s, from its top edge (contrast %.0f, "
