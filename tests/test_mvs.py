@@ -482,6 +482,34 @@ def test_layout_takes_the_farthest_planes_beyond_the_cameras():
     assert got == sorted([((0.0, 0.0, 1.0), 0.0), ((-1.0, -0.0, -0.0), 3.0)])
 
 
+def test_layout_ceiling_lies_a_room_height_above_the_floor():
+    """A door's soffit, 2.03 m up, is above the cameras but no ceiling where the fragment has a floor
+    (rooms are 2.3 m high and more); the ceiling at 2.4 m is taken over it. Without a floor the soffit
+    is the only measure there is."""
+    from planarrecon_blender.core.geometry import mvs_layout as layout
+    from planarrecon_blender.core.geometry.mvs_planar import Fill, PlanarFillConfig
+
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, 0.0, 1.5]
+    px = np.arange(1000)
+
+    def fill(n_w, coord):
+        n_w = np.asarray(n_w, float)
+        return Fill(px, np.ones(1000, np.float32), n_w, float(-(coord - n_w @ pose[:3, 3])))
+
+    axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    cfg = PlanarFillConfig()
+
+    def ceilings(fl):
+        planes = layout.layout_planes({0: fl}, {0: pose}, axes, 20000, cfg)
+        return [round(d, 3) for n, d in planes if n[2] < -0.9]
+
+    floor, soffit, ceiling = fill([0, 0, 1], 0.0), fill([0, 0, 1], 2.03), fill([0, 0, 1], 2.4)
+    assert ceilings([floor, soffit]) == []
+    assert ceilings([floor, soffit, ceiling]) == [2.4]
+    assert ceilings([soffit]) == [2.03]
+
+
 def test_wall_yaw_from_lines_follows_a_turned_world():
     """Uniform room surfaces (their edges are the straight lines) and a textured table; the world turned
     by 25 degrees turns the estimate with it. Noise textures alone give no direction (None)."""

@@ -112,15 +112,19 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
         is_up = a_idx == 0
         beyond_hi = cam.max() + (cfg.layout_ceiling_margin_m if is_up else cfg.layout_wall_margin_m)
         beyond_lo = cam.min() - (cfg.layout_floor_margin_m if is_up else cfg.layout_wall_margin_m)
-        for side in (+1, -1):
+        chosen = {}
+        for side in (-1, +1):  # the floor before the ceiling, which must lie high enough above it
             cand = [c for c, wt in clusters if wt >= min_weight and (c > beyond_hi if side > 0 else c < beyond_lo)]
-            if not cand:
-                continue
-            # the farthest: furniture fronts and tops stand inside the room, parallel to its walls and floor
-            coord = max(cand) if side > 0 else min(cand)
-            # normal towards the cameras: for the + side (beyond the cameras along +axis) it is -axis
-            n = -axis * side
-            out.append((n, float(-(n @ (axis * coord)))))
+            if is_up and side > 0 and -1 in chosen:
+                cand = [c for c in cand if c >= chosen[-1] + cfg.layout_min_ceiling_above_floor_m]
+            if cand:
+                # the farthest: furniture fronts and tops stand inside the room, parallel to its walls and floor
+                chosen[side] = max(cand) if side > 0 else min(cand)
+        for side in (+1, -1):
+            if side in chosen:
+                # normal towards the cameras: for the + side (beyond the cameras along +axis) it is -axis
+                n = -axis * side
+                out.append((n, float(-(n @ (axis * chosen[side])))))
     return out
 
 

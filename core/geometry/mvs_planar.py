@@ -125,6 +125,9 @@ class PlanarFillConfig:
     layout_wall_margin_m: float = 0.3
     layout_ceiling_margin_m: float = 0.1
     layout_floor_margin_m: float = 0.3
+    #: where the fragment has a floor, the ceiling lies at least this far above it, metres: door and
+    #: window soffits reach 2.2 m (core/geometry/mvs_ceiling.py's bound), rooms are 2.3 m high and more
+    layout_min_ceiling_above_floor_m: float = 2.25
     #: a bounding plane needs filled pixels of at least this fraction of one image, over the fragment
     layout_min_weight_fraction: float = 0.015
     #: a hole takes a bounding plane only with this many depths on its rim lying on the plane
