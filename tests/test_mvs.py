@@ -450,18 +450,27 @@ def test_one_edge_does_not_fix_a_plane():
     assert abs(abs(planes[0].normal_cam[2]) - 1.0) < 1e-6 and abs(abs(planes[0].offset_m) - 3.0) < 0.01
 
 
-def test_layout_takes_the_farthest_planes_beyond_the_cameras():
-    from planarrecon_blender.core.geometry import mvs_layout as layout
-    from planarrecon_blender.core.geometry.mvs_planar import Fill, PlanarFillConfig
+def _layout_camera_and_fill():
+    """A camera 1.5 m up (world = camera axes shifted up; only the centres matter to the layout) and
+    fill(n_w, coord): a 1000-pixel fill of the world plane n_w . X = coord, given in its frame."""
+    from planarrecon_blender.core.geometry.mvs_planar import Fill
 
     pose = np.eye(4)
-    pose[:3, 3] = [0.0, 0.0, 1.5]  # world = camera axes shifted up; only the centres matter here
+    pose[:3, 3] = [0.0, 0.0, 1.5]
     px = np.arange(1000)
 
-    def fill(n_w, coord):  # a plane n_w . X = coord in the world, given in this camera's frame
+    def fill(n_w, coord):
         n_w = np.asarray(n_w, float)
         return Fill(px, np.ones(1000, np.float32), n_w, float(-(coord - n_w @ pose[:3, 3])))
 
+    return pose, fill
+
+
+def test_layout_takes_the_farthest_planes_beyond_the_cameras():
+    from planarrecon_blender.core.geometry import mvs_layout as layout
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
+
+    pose, fill = _layout_camera_and_fill()
     fills = {0: [fill([0, 0, 1], 0.0), fill([0, 0, 1], 0.7),  # floor and a table top below the camera
                  fill([1, 0, 0], 2.0), fill([1, 0, 0], 3.0),  # a cabinet front, then the wall behind it
                  fill([0, 0, 1], 1.6)]}                        # above the camera but too close to be a ceiling
@@ -487,16 +496,9 @@ def test_layout_ceiling_lies_a_room_height_above_the_floor():
     (rooms are 2.3 m high and more); the ceiling at 2.4 m is taken over it. Without a floor the soffit
     is the only measure there is."""
     from planarrecon_blender.core.geometry import mvs_layout as layout
-    from planarrecon_blender.core.geometry.mvs_planar import Fill, PlanarFillConfig
+    from planarrecon_blender.core.geometry.mvs_planar import PlanarFillConfig
 
-    pose = np.eye(4)
-    pose[:3, 3] = [0.0, 0.0, 1.5]
-    px = np.arange(1000)
-
-    def fill(n_w, coord):
-        n_w = np.asarray(n_w, float)
-        return Fill(px, np.ones(1000, np.float32), n_w, float(-(coord - n_w @ pose[:3, 3])))
-
+    pose, fill = _layout_camera_and_fill()
     axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     cfg = PlanarFillConfig()
 

@@ -69,7 +69,9 @@ def layout_planes(fills: dict[int, list[Fill]], poses: dict[int, np.ndarray], ax
     of the fragment, world frame: peaks of their coordinates along an axis are candidates too (a
     textured floor has stereo depth, not fills; not for the ceiling, which is rarely textured, while
     furniture tops and lamps below it are); known_planes_w: (normal, offset) world planes of the room
-    found before (earlier fragments), candidates with just enough weight to count."""
+    found before (earlier fragments), candidates with just enough weight to count. Per axis the farthest
+    candidate beyond the cameras on each side wins; the ceiling only from
+    cfg.layout_min_ceiling_above_floor_m above the floor, where there is one (a door's soffit is no ceiling)."""
     if len(axes_w) < 1 or not fills:
         return []
     centres = np.array([poses[r][:3, 3] for r in fills])
