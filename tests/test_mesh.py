@@ -617,3 +617,31 @@ def test_a_wall_running_on_past_its_neighbour_keeps_what_was_seen():
         a = PlanePolygon(1, a_basis, _ccw_ring(a_basis, [[0, 3, 0], [end_x, 3, 0], [end_x, 3, 2.5], [0, 3, 2.5]]))
         out = a_basis.to_3d(snap_outer_ring(a, [a, b], config.snap_distance_m, 30.0, 16, config.snap_through_m))
         assert out[:, 0].max() == pytest.approx(expect_x, abs=1e-9), (end_x, out)
+
+
+
+def test_a_notch_in_an_edge_along_the_floor_does_not_stop_the_snapping():
+    """Wall A (y = 3) between the floor (z = 0), wall B (x = 4) and the ceiling (z = 2.275); its
+    outline (a real capture's wall, moved into these axes) runs along the floor with a notch 11 cm
+    high where furniture stood. Snapped onto the floor line, the notch's edges lie on that line and
+    turn back along it; the spike is dropped, so the outline meets the floor, the corner and the
+    ceiling instead of staying unsnapped everywhere (a ring that turns back on itself is invalid)."""
+    from planarrecon_blender.core.mesh.snap import PlanePolygon, snap_outer_ring
+
+    a_basis, b_basis = _corner_bases()
+    floor_basis = plane_basis(np.array([0.0, 0.0, 1.0]), 0.0)
+    ceiling_basis = plane_basis(np.array([0.0, 0.0, -1.0]), 2.275)
+    xz = [(3.693, -0.019), (1.989, -0.001), (2.443, 0.017), (2.484, 0.111), (1.065, 0.005), (0.742, 1.2),
+          (0.861, 1.306), (0.779, 1.494), (0.874, 2.225), (3.313, 2.308), (4.008, 2.2), (3.885, 0.254),
+          (4.019, 0.419), (4.019, -0.007)]
+    a = PlanePolygon(1, a_basis, _ccw_ring(a_basis, [[x, 3, z] for x, z in xz]))
+    b = PlanePolygon(2, b_basis, _ccw_ring(b_basis, [[4, 0, 0], [4, 3, 0], [4, 3, 2.275], [4, 0, 2.275]]))
+    floor = PlanePolygon(3, floor_basis, _ccw_ring(floor_basis, [[0, 0, 0], [4, 0, 0], [4, 3, 0], [0, 3, 0]]))
+    ceiling = PlanePolygon(4, ceiling_basis, _ccw_ring(ceiling_basis, [[0, 0, 2.275], [4, 0, 2.275], [4, 3, 2.275],
+                                                                      [0, 3, 2.275]]))
+    config = MeshConfig()
+    out = a_basis.to_3d(snap_outer_ring(a, [a, b, floor, ceiling], config.snap_distance_m, 30.0, 16,
+                                        config.snap_through_m, frozenset({2, 3, 4})))
+    for axis, value in ((0, 4.0), (2, 0.0), (2, 2.275)):
+        assert np.isclose(out[:, axis], value, atol=1e-9).sum() == 2, (axis, value, out)
+    assert out[:, 2].min() == pytest.approx(0.0, abs=1e-9) and out[:, 0].max() == pytest.approx(4.0, abs=1e-9)

@@ -6,7 +6,8 @@ shorter one where the edge lies beyond the line, through the neighbour: moving i
 support), that runs along it, and whose neighbour's outline reaches the same stretch of the line is
 moved onto the line; the edges next to it are extended or trimmed to meet it, and whatever of the
 outline is left beyond the line is clipped. Walls then meet the floor, the ceiling and each other along shared
-lines, and corners become the exact triple points of three planes.
+lines, and corners become the exact triple points of three planes. A notch between two edges moved onto
+the same line becomes a spike of no width there, and is dropped.
 """
 
 from __future__ import annotations
@@ -93,6 +94,22 @@ def _edge_covered(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1:
     probes = (on_line[:, None, :] + steps[None, :, None] * inward).reshape(-1, 2)
     inside = points_in_polygon(probes, other.outer, other.holes).reshape(len(on_line), len(steps))
     return bool(inside.any(axis=1).mean() >= _MIN_COVER_FRACTION)
+
+
+def _without_spikes(ring: np.ndarray, sin_tol: float = 1e-4) -> np.ndarray:
+    """The ring without the vertices where it turns back along its own line (a spike of no width:
+    snapping flattens a notch between two edges on the same line into one). Removing one changes no
+    area; each removal lets its neighbours be tested again."""
+    r = np.asarray(ring, float)
+    while len(r) > 3:
+        a, b = r - np.roll(r, 1, axis=0), np.roll(r, -1, axis=0) - r
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        cross = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / np.maximum(la * lb, 1e-18)
+        back = (np.abs(cross) < sin_tol) & ((a * b).sum(1) < 0)
+        if not back.any():
+            break
+        r = clean_ring(np.delete(r, int(np.flatnonzero(back)[0]), axis=0), min_edge_m=1e-4, collinear_sin=sin_tol)
+    return r
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
@@ -187,7 +204,7 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         if 3 <= len(clean_ring(clipped, min_edge_m=1e-4, collinear_sin=1e-4)) <= cap and \
                 abs(signed_area(out)) - abs(signed_area(clipped)) <= behind_m * length:
             out = clipped
-    out = clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4)
+    out = _without_spikes(clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4))
     area0 = abs(signed_area(ring))
     if (len(out) < 3 or signed_area(out) <= 0 or not ring_is_simple(out)
             or abs(signed_area(out) - area0) > 0.25 * area0):
