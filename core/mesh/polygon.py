@@ -67,6 +67,22 @@ def clean_ring(ring: np.ndarray, min_edge_m: float = 1e-6, collinear_sin: float 
     return r
 
 
+def without_spikes(ring: np.ndarray, sin_tol: float = 1e-4) -> np.ndarray:
+    """The ring without the vertices where it turns back along its own line (a spike of no width:
+    snapping flattens a notch between two edges on the same line into one). Removing one changes no
+    area; each removal lets its neighbours be tested again (``clean_ring`` keeps such vertices)."""
+    r = np.asarray(ring, float)
+    while len(r) > 3:
+        a, b = r - _prev(r), _next(r) - r
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        cross = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / np.maximum(la * lb, 1e-18)
+        back = (np.abs(cross) < sin_tol) & ((a * b).sum(1) < 0)
+        if not back.any():
+            break
+        r = clean_ring(np.delete(r, int(np.flatnonzero(back)[0]), axis=0), min_edge_m=1e-4, collinear_sin=sin_tol)
+    return r
+
+
 def _segments(ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     r = np.asarray(ring, float)
     return r, _next(r)

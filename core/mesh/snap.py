@@ -19,7 +19,7 @@ import numpy as np
 
 from .basis import PlaneBasis
 from .polygon import (clean_ring, clip_ring_halfplane, distance_to_polygon, line_intersection, points_in_polygon,
-                      polygon_is_valid, ring_is_simple, signed_area)
+                      polygon_is_valid, ring_is_simple, signed_area, without_spikes)
 
 #: edges must run within this angle of the intersection line to snap, degrees
 _EDGE_ANGLE_DEG = 20.0
@@ -94,22 +94,6 @@ def _edge_covered(target: PlanePolygon, other: PlanePolygon, p0: np.ndarray, p1:
     probes = (on_line[:, None, :] + steps[None, :, None] * inward).reshape(-1, 2)
     inside = points_in_polygon(probes, other.outer, other.holes).reshape(len(on_line), len(steps))
     return bool(inside.any(axis=1).mean() >= _MIN_COVER_FRACTION)
-
-
-def _without_spikes(ring: np.ndarray, sin_tol: float = 1e-4) -> np.ndarray:
-    """The ring without the vertices where it turns back along its own line (a spike of no width:
-    snapping flattens a notch between two edges on the same line into one). Removing one changes no
-    area; each removal lets its neighbours be tested again."""
-    r = np.asarray(ring, float)
-    while len(r) > 3:
-        a, b = r - np.roll(r, 1, axis=0), np.roll(r, -1, axis=0) - r
-        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-        cross = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / np.maximum(la * lb, 1e-18)
-        back = (np.abs(cross) < sin_tol) & ((a * b).sum(1) < 0)
-        if not back.any():
-            break
-        r = clean_ring(np.delete(r, int(np.flatnonzero(back)[0]), axis=0), min_edge_m=1e-4, collinear_sin=sin_tol)
-    return r
 
 
 def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_distance_m: float,
@@ -204,7 +188,7 @@ def snap_outer_ring(target: PlanePolygon, neighbours: list[PlanePolygon], snap_d
         if 3 <= len(clean_ring(clipped, min_edge_m=1e-4, collinear_sin=1e-4)) <= cap and \
                 abs(signed_area(out)) - abs(signed_area(clipped)) <= behind_m * length:
             out = clipped
-    out = _without_spikes(clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4))
+    out = without_spikes(clean_ring(out, min_edge_m=1e-4, collinear_sin=1e-4))
     area0 = abs(signed_area(ring))
     if (len(out) < 3 or signed_area(out) <= 0 or not ring_is_simple(out)
             or abs(signed_area(out) - area0) > 0.25 * area0):
